@@ -1,0 +1,148 @@
+"""Vector fields: the J2 leader, one nonlinear follower, and the whole formation.
+
+All fields have the diffrax signature `f(t, y, args)` and are plain functions: no jit,
+so callers may compose jit, vmap and the autodiff transforms freely.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._body import Body
+
+
+class LeaderTerms(NamedTuple):
+    """Quantities of the leader's orbit shared by every follower at one instant.
+
+    Angular velocity `(w_x, 0, w_z)` (rad/s) and acceleration `(a_x, 0, a_z)` (rad/s^2)
+    of the LVLH frame, in LVLH components; the rest are the leader's radius and the
+    sines and cosines of its inclination and argument of latitude.
+    """
+
+    r: Array
+    vx: Array
+    h: Array
+    sin_i: Array
+    cos_i: Array
+    sin_theta: Array
+    cos_theta: Array
+    w_x: Array
+    w_z: Array
+    a_x: Array
+    a_z: Array
+
+
+class FormationState(NamedTuple):
+    """State of a formation: `leader` (6,) and `relative` (N, 6) LVLH states."""
+
+    leader: Array
+    relative: Array
+
+
+def leader_terms(leader: Float[ArrayLike, "6"], body: Body) -> LeaderTerms:
+    """Frame angular velocity and acceleration for a J2 leader state (r, vx, h, raan,
+    inc, theta). These are the only leader quantities the follower equations need."""
+    r, vx, h, _, inc, theta = leader
+    k = body.k_j2
+    si, ci = jnp.sin(inc), jnp.cos(inc)
+    st, ct = jnp.sin(theta), jnp.cos(theta)
+    s2i = 2 * si * ci
+    w_x = -k * s2i * st / (h * r**3)
+    w_z = h / r**2
+    a_z = -2 * h * vx / r**3 - k * si**2 * (2 * st * ct) / r**5
+    a_x = (
+        -k * s2i * ct / r**5
+        + 3 * vx * k * s2i * st / (r**4 * h)
+        # ~0.1 % of a_x, but dropping it costs metres over 20 orbits.
+        - 8 * k**2 * si**3 * ci * st**2 * ct / (r**6 * h**2)
+    )
+    return LeaderTerms(r, vx, h, si, ci, st, ct, w_x, w_z, a_x, a_z)
+
+
+def leader_derivative(leader: Float[ArrayLike, "6"], body: Body) -> Float[Array, "6"]:
+    """d/dt of a J2 leader state (r, vx, h, raan, inc, theta); shape (6,)."""
+    r, vx, h, _, inc, theta = leader
+    k = body.k_j2
+    si, ci = jnp.sin(inc), jnp.cos(inc)
+    st, ct = jnp.sin(theta), jnp.cos(theta)
+    d_vx = h**2 / r**3 - body.mu / r**2 - k / r**4 * (1 - 3 * si**2 * st**2)
+    d_h = -k * si**2 * (2 * st * ct) / r**3
+    d_raan = -2 * k * ci * st**2 / (h * r**3)
+    d_inc = -k * (2 * si * ci) * (2 * st * ct) / (2 * h * r**3)
+    d_theta = h / r**2 + 2 * k * ci**2 * st**2 / (h * r**3)
+    return jnp.stack([vx, d_vx, d_h, d_raan, d_inc, d_theta])
+
+
+def leader_field(t, leader: Float[Array, "6"], args: Body) -> Float[Array, "6"]:
+    """diffrax vector field of the J2 leader; `args` is the `Body`."""
+    del t
+    return leader_derivative(leader, args)
+
+
+def _inv_pow_diff(r, d, n):
+    """1/r_j^n - 1/r^n without cancellation, where r_j^2 = r^2 + d."""
+    return jnp.expm1(-0.5 * n * jnp.log1p(d / r**2)) / r**n
+
+
+def follower_derivative(
+    rel: Float[ArrayLike, "6"], terms: LeaderTerms, body: Body
+) -> Float[Array, "6"]:
+    """d/dt of ONE follower's LVLH state (x, y, z, x', y', z') in the exact nonlinear J2
+    model (Xu & Wang 2008), given the shared leader quantities."""
+    x, y, z, dx, dy, dz = rel
+    r, si, ci, st, ct = terms.r, terms.sin_i, terms.cos_i, terms.sin_theta, terms.cos_theta
+    w_x, w_z, a_x, a_z = terms.w_x, terms.w_z, terms.a_x, terms.a_z
+    mu, k = body.mu, body.k_j2
+
+    # Differences of follower and leader gravity terms are formed from d = r_j^2 - r^2
+    # and the follower's extra ECI Z, so that nothing cancels for small separations.
+    d = x * (2 * r + x) + y**2 + z**2
+    z_leader = r * si * st
+    dz_eci = x * si * st + y * si * ct + z * ci
+    z_j = z_leader + dz_eci
+    inv_r3, inv_r5, inv_r7 = r**-3, r**-5, r**-7
+    g3, g5, g7 = (_inv_pow_diff(r, d, n) for n in (3, 5, 7))
+    eta2 = mu * inv_r3 + k * inv_r5 - 5 * k * z_leader**2 * inv_r7
+    # eta_j^2 - eta^2 and zeta_j - zeta, expanded around the leader.
+    d_eta2 = mu * g3 + k * g5 - 5 * k * (dz_eci * (2 * z_leader + dz_eci) * (inv_r7 + g7) + z_leader**2 * g7)
+    d_zeta = 2 * k * (dz_eci * (inv_r5 + g5) + z_leader * g5)
+    eta_j2 = eta2 + d_eta2
+
+    ddx = (
+        2 * dy * w_z - x * (eta_j2 - w_z**2) + y * a_z - z * w_x * w_z
+        - d_zeta * si * st - r * d_eta2
+    )
+    ddy = (
+        -2 * dx * w_z + 2 * dz * w_x - x * a_z - y * (eta_j2 - w_z**2 - w_x**2) + z * a_x
+        - d_zeta * si * ct
+    )
+    ddz = -2 * dy * w_x - x * w_x * w_z - y * a_x - z * (eta_j2 - w_x**2) - d_zeta * ci
+    return jnp.stack([dx, dy, dz, ddx, ddy, ddz])
+
+
+def follower_field(
+    t, rel: Float[Array, "6"], args: tuple[Float[Array, "6"], Body]
+) -> Float[Array, "6"]:
+    """diffrax vector field of one follower about a FROZEN leader state.
+
+    `args = (leader, body)`. Mostly useful for linearization and tests; to propagate,
+    use `formation_field`, which moves the leader too.
+    """
+    del t
+    leader, body = args
+    return follower_derivative(rel, leader_terms(leader, body), body)
+
+
+def formation_field(t, y: FormationState, args: Body) -> FormationState:
+    """diffrax vector field of a leader and N followers; `args` is the `Body`.
+
+    The leader's quantities are computed once per evaluation and shared by every
+    follower; followers are batched with vmap.
+    """
+    del t
+    body = args
+    terms = leader_terms(y.leader, body)
+    d_rel = jax.vmap(follower_derivative, in_axes=(0, None, None))(y.relative, terms, body)
+    return FormationState(leader_derivative(y.leader, body), d_rel)

@@ -1,0 +1,133 @@
+"""Osculating classical orbital elements <-> ECI state, and the leader state from elements."""
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._body import EARTH, Body
+from ._frames import _orbit_angles, _traced, lvlh_to_eci_matrix
+from ._validate import check_last_axis, require, require_finite
+
+
+def _wrap(angle):
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+def _check_elements(a, e, inc, body):
+    a = require_finite(a, "semi-major axis a")
+    e = require_finite(e, "eccentricity e")
+    inc = require_finite(inc, "inclination")
+    e = require(e, (e < 0) | (e >= 1), "eccentricity e must satisfy 0 <= e < 1", shown=e)
+    a = require(a, a <= 0, "semi-major axis a must be > 0 km", shown=a)
+    rp = a * (1 - e)
+    radius_txt = "" if _traced(body.radius) else f" {float(body.radius)} km"
+    a = require(
+        a,
+        rp <= body.radius,
+        f"perigee radius a (1 - e) must exceed the body's radius{radius_txt}",
+        shown=rp,
+    )
+    return a, e, inc
+
+
+def _elements_to_plane(a, e, nu, mu):
+    """Radius and LVLH velocity components of a Keplerian orbit at true anomaly nu."""
+    p = a * (1 - e**2)
+    cn, sn = jnp.cos(nu), jnp.sin(nu)
+    r = p / (1 + e * cn)
+    sqrt_mu_p = jnp.sqrt(mu / p)
+    return r, sqrt_mu_p * e * sn, sqrt_mu_p * (1 + e * cn)
+
+
+def elements_to_eci(
+    a: ArrayLike,
+    e: ArrayLike,
+    i: ArrayLike,
+    raan: ArrayLike,
+    argp: ArrayLike,
+    nu: ArrayLike,
+    body: Body = EARTH,
+) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch 3"]]:
+    """ECI position and velocity from osculating classical elements.
+
+    **Arguments:** semi-major axis `a` (km), eccentricity `e` (0 <= e < 1), inclination
+    `i`, right ascension of the ascending node `raan`, argument of perigee `argp` and
+    true anomaly `nu` (rad). All broadcast together to `(*batch)`.
+
+    **Returns:** `(r, v)`, km and km/s, each `(*batch, 3)`.
+
+    Raises `ValueError` for e outside [0, 1), a <= 0, a perigee inside the body, or
+    non-finite values.
+    """
+    a, e, i, raan, argp, nu = jnp.broadcast_arrays(
+        *(jnp.asarray(x) for x in (a, e, i, raan, argp, nu))
+    )
+    a, e, i = _check_elements(a, e, i, body)
+    r, v_r, v_t = _elements_to_plane(a, e, nu, body.mu)
+    c = lvlh_to_eci_matrix(raan, i, argp + nu)
+    # Radial and along-track unit vectors are the first two LVLH columns.
+    x_hat, y_hat = c[..., :, 0], c[..., :, 1]
+    return r[..., None] * x_hat, v_r[..., None] * x_hat + v_t[..., None] * y_hat
+
+
+def eci_to_elements(
+    r: Float[ArrayLike, "*batch 3"], v: Float[ArrayLike, "*batch 3"], body: Body = EARTH
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """Osculating classical elements from an ECI state.
+
+    **Arguments:** `r` (km), `v` (km/s), shape `(*batch, 3)`.
+
+    **Returns:** `(a, e, i, raan, argp, nu)`, each `(*batch)`; km and rad. For
+    equatorial orbits the node, and for circular orbits the perigee, are undefined:
+    some direction is returned such that `elements_to_eci` reproduces the state.
+    """
+    r, v = jnp.asarray(r), jnp.asarray(v)
+    check_last_axis(r, 3, "r")
+    check_last_axis(v, 3, "v")
+    r = require_finite(r, "r")
+    v = require_finite(v, "v")
+    mu = body.mu
+    rn = jnp.linalg.norm(r, axis=-1)
+    r = require(r, rn <= 0, "position norm |r| must be > 0 km", shown=rn)
+    raan, inc, u, h = _orbit_angles(r, v)
+    rv = jnp.sum(r * v, -1)
+    e_cos = h**2 / (mu * rn) - 1
+    e_sin = rv * h / (mu * rn)
+    e = jnp.hypot(e_cos, e_sin)
+    nu = jnp.arctan2(e_sin, e_cos)
+    a = h**2 / (mu * (1 - e**2))
+    return a, e, inc, raan, _wrap(u - nu), nu
+
+
+def leader_from_elements(
+    a: ArrayLike,
+    e: ArrayLike,
+    i: ArrayLike,
+    raan: ArrayLike,
+    argp: ArrayLike,
+    nu: ArrayLike,
+    body: Body = EARTH,
+) -> Float[Array, "*batch 6"]:
+    """Leader state (r, vx, h, raan, inc, theta) from osculating classical elements.
+
+    Same arguments as `elements_to_eci`; returns `(*batch, 6)` with theta = argp + nu
+    (not wrapped).
+    """
+    a, e, i, raan, argp, nu = jnp.broadcast_arrays(
+        *(jnp.asarray(x) for x in (a, e, i, raan, argp, nu))
+    )
+    a, e, i = _check_elements(a, e, i, body)
+    r, v_r, v_t = _elements_to_plane(a, e, nu, body.mu)
+    return jnp.stack([r, v_r, r * v_t, raan, i, argp + nu], axis=-1)
+
+
+def leader_elements(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
+    """Osculating (a, e, i, raan, argp, nu) of a leader state, each `(*batch)`."""
+    leader = jnp.asarray(leader)
+    check_last_axis(leader, 6, "leader")
+    r, vx, h, raan, inc, theta = jnp.moveaxis(leader, -1, 0)
+    e_cos = h**2 / (body.mu * r) - 1
+    e_sin = vx * h / body.mu
+    e = jnp.hypot(e_cos, e_sin)
+    nu = jnp.arctan2(e_sin, e_cos)
+    a = h**2 / (body.mu * (1 - e**2))
+    return a, e, inc, raan, _wrap(theta - nu), nu

@@ -1,0 +1,218 @@
+"""Propagation of a leader and its followers with diffrax."""
+
+from typing import Literal
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from ._body import EARTH, Body
+from ._dynamics import FormationState, formation_field
+from ._frames import check_leader
+from ._relative import eci_from_relative
+from ._validate import check_last_axis, require, require_finite, warn_if_low_precision
+
+# Defaults chosen by tests/test_accuracy.py and docs in README ("Accuracy and cost"):
+# relative positions within 1 mm of an ECI truth over 20 orbits, separations to 50 km,
+# LEO and e = 0.74.
+DEFAULT_RTOL = 1e-11
+DEFAULT_ATOL = 1e-12  # km: a 1 nm floor on each follower's position error per step
+DEFAULT_MAX_STEPS = 1_000_000
+
+
+class Trajectory(eqx.Module):
+    """A propagated formation.
+
+    **Fields:**
+
+    - `ts`: output times, s, `(T,)`.
+    - `leader`: leader states (r, vx, h, raan, inc, theta), `(T, 6)`.
+    - `relative`: LVLH relative states, `(T, N, 6)`, or `(T, 6)` for a single follower
+      given as `(6,)`.
+    - `num_steps`: accepted solver steps (scalar int).
+    - `result`: a `diffrax.RESULTS` value; `diffrax.RESULTS.successful` unless the
+      solve failed and `throw=False` was passed.
+    """
+
+    ts: Float[Array, " T"]
+    leader: Float[Array, "T 6"]
+    relative: Float[Array, "T *N 6"]
+    num_steps: Int[Array, ""]
+    result: diffrax.RESULTS
+
+    @property
+    def succeeded(self):
+        """Boolean array: True where the solve reached the final time."""
+        return self.result == diffrax.RESULTS.successful
+
+    def separation(self) -> Float[Array, "T *N"]:
+        """Distance of each follower from the leader, km."""
+        return jnp.linalg.norm(self.relative[..., :3], axis=-1)
+
+    def follower_eci(self, body: Body = EARTH):
+        """ECI position (km) and velocity (km/s) of each follower, `(T, *N, 3)` each."""
+        leader = self.leader if self.relative.ndim == 2 else self.leader[:, None, :]
+        return eci_from_relative(leader, self.relative, body)
+
+
+class _FormationNorm(eqx.Module):
+    """Error norm for the step-size controller, in each satellite's own units.
+
+    The leader's error is measured relative to its orbit (r, v, h, and radians); each
+    follower's relative to its own separation. The step is sized for the worst
+    satellite, so a close follower is never controlled by the leader's tolerance.
+    """
+
+    leader_scale: Array
+    relative_scale: Array
+
+    def __call__(self, err: FormationState):
+        leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
+        followers = jnp.sqrt(jnp.mean((err.relative / self.relative_scale) ** 2, axis=-1))
+        return jnp.maximum(leader, jnp.max(followers, initial=0.0))
+
+
+def _error_scales(leader0, rel0, body, rtol, atol):
+    r, vx, h = leader0[0], leader0[1], leader0[2]
+    one = jnp.ones_like(r)
+    leader_scale = rtol * jnp.stack([r, h / r, h, one, one, one])
+    # Follower velocities are scaled by the mean motion: a velocity error dv shifts the
+    # follower's semi-major axis and so grows into along-track drift ~ dv / n per orbit.
+    p = h**2 / body.mu
+    ecc2 = (p / r - 1) ** 2 + (vx * h / body.mu) ** 2
+    n = jnp.sqrt(body.mu / (p / (1 - ecc2)) ** 3)
+    sep = jnp.linalg.norm(rel0[:, :3], axis=-1)
+    pos = rtol * sep + atol
+    relative_scale = jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=-1)
+    return leader_scale, relative_scale
+
+
+def _adjoint(adjoint):
+    if adjoint == "reverse":
+        return diffrax.RecursiveCheckpointAdjoint()
+    if adjoint == "forward":
+        return diffrax.ForwardMode()
+    if isinstance(adjoint, diffrax.AbstractAdjoint):
+        return adjoint
+    raise ValueError(
+        f"adjoint must be 'reverse', 'forward' or a diffrax.AbstractAdjoint, got {adjoint!r}"
+    )
+
+
+@eqx.filter_jit
+def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
+                     progress_meter, dt0):
+    leader_scale, relative_scale = _error_scales(leader0, rel0, body, rtol, atol)
+    # atol=1, rtol=0 hands the raw error to the norm, which applies the scales above.
+    controller = diffrax.PIDController(
+        rtol=0.0, atol=1.0, norm=_FormationNorm(leader_scale, relative_scale)
+    )
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(formation_field),
+        solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=dt0,
+        y0=FormationState(leader0, rel0),
+        args=body,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+        adjoint=adjoint,
+        throw=throw,
+        progress_meter=progress_meter,
+    )
+    return sol.ts, sol.ys.leader, sol.ys.relative, sol.stats["num_accepted_steps"], sol.result
+
+
+def check_times(ts):
+    ts = jnp.asarray(ts)
+    if ts.ndim != 1 or ts.shape[0] < 2:
+        raise ValueError(f"ts must be a 1-d array of at least 2 times, got shape {ts.shape}")
+    ts = require_finite(ts, "ts")
+    steps = jnp.diff(ts)
+    return require(ts, steps <= 0, "ts must be strictly increasing; step ts[i+1] - ts[i]", shown=steps)
+
+
+def check_relative(rel0, leader0, body, name="rel0"):
+    rel0 = jnp.asarray(rel0)
+    check_last_axis(rel0, 6, name, max_ndim=2)
+    rel0 = require_finite(rel0, name)
+    rho = rel0[..., :3]
+    r_f = jnp.linalg.norm(jnp.array([1.0, 0.0, 0.0]) * leader0[0] + rho, axis=-1)
+    return require(
+        rel0, r_f <= body.radius, f"{name}: follower is inside the body, radius r_j (km)", shown=r_f
+    )
+
+
+def propagate(
+    leader0: Float[ArrayLike, "6"],
+    rel0: Float[ArrayLike, "*N 6"],
+    ts: Float[ArrayLike, " T"],
+    *,
+    model: Literal["nonlinear"] = "nonlinear",
+    body: Body = EARTH,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    solver: diffrax.AbstractSolver | None = None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    adjoint="reverse",
+    throw: bool = True,
+    progress_meter: diffrax.AbstractProgressMeter | None = None,
+    dt0: float | None = None,
+) -> Trajectory:
+    """Propagate a J2 leader and its followers.
+
+    **Arguments:**
+
+    - `leader0`: leader state (r, vx, h, raan, inc, theta) at `ts[0]`, `(6,)`; km, km/s,
+      km^2/s, rad.
+    - `rel0`: LVLH relative states (x, y, z, x', y', z') of the followers, km and km/s,
+      `(N, 6)`, or `(6,)` for one follower.
+    - `ts`: output times, s, strictly increasing, `(T,)`; the solve runs from `ts[0]` to
+      `ts[-1]`.
+    - `model`: `"nonlinear"`, the exact J2 relative dynamics of Xu & Wang (2008).
+    - `body`: central body constants; differentiable.
+    - `rtol`: relative accuracy of each step, for the leader relative to its orbit (r,
+      v, h, 1 rad) and for each follower relative to its own initial separation.
+    - `atol`: floor on each follower's per-step position error, km (velocities use the
+      same times the mean motion).
+    - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
+    - `max_steps`: the solve fails (see `throw`) if it needs more steps.
+    - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
+      `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`.
+    - `throw`: raise if the solve fails. With `throw=False` a failed solve returns a
+      trajectory whose `result` says so (its states after the failure are not valid).
+    - `progress_meter`: e.g. `diffrax.TqdmProgressMeter()` for long runs.
+    - `dt0`: initial step, s; chosen automatically by default.
+
+    **Returns:** a `Trajectory`.
+
+    The solve is jit-compiled here; repeated calls with the same shapes, dtypes and
+    static options do not recompile. It is differentiable in `leader0`, `rel0` and
+    `body` and may be vmapped over scenarios.
+    """
+    if model != "nonlinear":
+        raise ValueError(f"model must be 'nonlinear', got {model!r}")
+    leader0 = jnp.asarray(leader0)
+    rel0 = jnp.asarray(rel0)
+    if leader0.shape != (6,):
+        raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
+    warn_if_low_precision(leader0, "leader0")
+    warn_if_low_precision(rel0, "rel0")
+    leader0 = check_leader(leader0, body, "leader0")
+    rel0 = check_relative(rel0, leader0, body)
+    ts = check_times(ts)
+    single = rel0.ndim == 1
+    rel = rel0[None] if single else rel0
+    dtype = jnp.result_type(leader0, rel, ts)
+    leader0, rel, ts = (x.astype(dtype) for x in (leader0, rel, ts))
+    solver = diffrax.Dopri8() if solver is None else solver
+    ts_out, leader, relative, num_steps, result = _solve_nonlinear(
+        leader0, rel, ts, body, float(rtol), float(atol), solver, max_steps,
+        _adjoint(adjoint), throw, progress_meter or diffrax.NoProgressMeter(), dt0,
+    )
+    if single:
+        relative = relative[:, 0]
+    return Trajectory(ts_out, leader, relative, num_steps, result)

@@ -1,0 +1,85 @@
+"""Follower ECI state <-> LVLH relative state (x, y, z, x', y', z').
+
+The relative velocity is the derivative seen in the rotating LVLH frame:
+C^T (v_f - v_l) = rho' + w x rho, with w = (w_x, 0, w_z) the frame's angular velocity,
+whose w_x comes from J2 (the out-of-plane acceleration of the leader).
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._body import EARTH, Body
+from ._frames import eci_from_leader, leader_from_eci, lvlh_to_eci_matrix
+from ._validate import check_last_axis, require_finite
+
+
+def lvlh_angular_velocity(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
+    """Angular velocity (w_x, w_z), rad/s, of the LVLH frame of a J2 leader state.
+
+    Returns two arrays of shape `(*batch)`; the y component is identically zero.
+    """
+    leader = jnp.asarray(leader)
+    r, _, h, _, inc, theta = jnp.moveaxis(leader, -1, 0)
+    w_x = -body.k_j2 * jnp.sin(2 * inc) * jnp.sin(theta) / (h * r**3)
+    return w_x, h / r**2
+
+
+def _omega_cross(w_x, w_z, rho):
+    # (w_x, 0, w_z) x (x, y, z)
+    x, y, z = rho[..., 0], rho[..., 1], rho[..., 2]
+    return jnp.stack([-w_z * y, w_z * x - w_x * z, w_x * y], axis=-1)
+
+
+def relative_from_eci(
+    r_leader: Float[ArrayLike, "*batch 3"],
+    v_leader: Float[ArrayLike, "*batch 3"],
+    r_follower: Float[ArrayLike, "*batch 3"],
+    v_follower: Float[ArrayLike, "*batch 3"],
+    body: Body = EARTH,
+) -> Float[Array, "*batch 6"]:
+    """LVLH relative state of a follower from the ECI states of leader and follower.
+
+    **Arguments:** positions (km) and velocities (km/s), `(..., 3)`; leading axes
+    broadcast (pass the leader as `(3,)` and followers as `(N, 3)` for one leader).
+
+    **Returns:** `(*batch, 6)`: (x, y, z) km and (x', y', z') km/s, the rotating-frame
+    derivative.
+    """
+    r_f, v_f = jnp.asarray(r_follower), jnp.asarray(v_follower)
+    check_last_axis(r_f, 3, "r_follower")
+    check_last_axis(v_f, 3, "v_follower")
+    r_f = require_finite(r_f, "r_follower")
+    v_f = require_finite(v_f, "v_follower")
+    r_l, v_l = jnp.asarray(r_leader), jnp.asarray(v_leader)
+    leader = leader_from_eci(r_l, v_l, body)
+    c = lvlh_to_eci_matrix(leader[..., 3], leader[..., 4], leader[..., 5])
+    w_x, w_z = lvlh_angular_velocity(leader, body)
+    rho = jnp.einsum("...ji,...j->...i", c, r_f - r_l)
+    drho = jnp.einsum("...ji,...j->...i", c, v_f - v_l) - _omega_cross(w_x, w_z, rho)
+    return jnp.concatenate([rho, drho], axis=-1)
+
+
+def eci_from_relative(
+    leader: Float[ArrayLike, "*batch 6"],
+    rel: Float[ArrayLike, "*batch 6"],
+    body: Body = EARTH,
+) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch 3"]]:
+    """ECI position (km) and velocity (km/s) of a follower from the leader state
+    (r, vx, h, raan, inc, theta) and the follower's LVLH relative state.
+
+    Leading axes of `leader` and `rel` broadcast. **Returns:** `(r, v)`, each
+    `(*batch, 3)`.
+    """
+    leader, rel = jnp.asarray(leader), jnp.asarray(rel)
+    check_last_axis(leader, 6, "leader")
+    check_last_axis(rel, 6, "rel")
+    r_l, v_l = eci_from_leader(leader, body)
+    c = lvlh_to_eci_matrix(leader[..., 3], leader[..., 4], leader[..., 5])
+    w_x, w_z = lvlh_angular_velocity(leader, body)
+    rho, drho = rel[..., :3], rel[..., 3:]
+    v_rel = drho + _omega_cross(w_x, w_z, rho)
+    # `c` may have fewer leading axes than `rel`; einsum broadcasts them.
+    return (
+        r_l + jnp.einsum("...ij,...j->...i", c, rho),
+        v_l + jnp.einsum("...ij,...j->...i", c, v_rel),
+    )
