@@ -22,6 +22,10 @@ from ._frames import (
     leader_from_eci as leader_from_eci,
     lvlh_to_eci_matrix as lvlh_to_eci_matrix,
 )
+from ._invariants import (
+    orbital_energy as orbital_energy,
+    polar_angular_momentum as polar_angular_momentum,
+)
 from ._propagate import Trajectory as Trajectory, propagate as propagate
 from ._relative import (
     eci_from_relative as eci_from_relative,

@@ -102,12 +102,16 @@ def _adjoint(adjoint):
 
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
-                     progress_meter, dt0):
+                     progress_meter, dt0, step_to_outputs):
     leader_scale, relative_scale = _error_scales(leader0, rel0, body, rtol, atol)
     # atol=1, rtol=0 hands the raw error to the norm, which applies the scales above.
     controller = diffrax.PIDController(
         rtol=0.0, atol=1.0, norm=_FormationNorm(leader_scale, relative_scale)
     )
+    if step_to_outputs:
+        # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
+        # alone costs millimetres. Ending steps on the output times avoids it.
+        controller = diffrax.ClipStepSizeController(controller, step_ts=ts)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(formation_field),
         solver,
@@ -151,7 +155,7 @@ def propagate(
     rel0: Float[ArrayLike, "*N 6"],
     ts: Float[ArrayLike, " T"],
     *,
-    model: Literal["nonlinear"] = "nonlinear",
+    model: Literal["nonlinear", "linear"] = "nonlinear",
     body: Body = EARTH,
     rtol: float = DEFAULT_RTOL,
     atol: float = DEFAULT_ATOL,
@@ -161,6 +165,7 @@ def propagate(
     throw: bool = True,
     progress_meter: diffrax.AbstractProgressMeter | None = None,
     dt0: float | None = None,
+    step_to_outputs: bool = True,
 ) -> Trajectory:
     """Propagate a J2 leader and its followers.
 
@@ -172,7 +177,12 @@ def propagate(
       `(N, 6)`, or `(6,)` for one follower.
     - `ts`: output times, s, strictly increasing, `(T,)`; the solve runs from `ts[0]` to
       `ts[-1]`.
-    - `model`: `"nonlinear"`, the exact J2 relative dynamics of Xu & Wang (2008).
+    - `model`: `"nonlinear"`, the exact J2 relative dynamics of Xu & Wang (2008), or
+      `"linear"`, their linearization at rho = 0 (`system_matrix`): one
+      state-transition matrix is integrated along the leader and applied to every
+      follower, so the cost hardly depends on N. For `"linear"`, `rtol` bounds each
+      follower's per-step error relative to its own separation (see `linear_stm`) and
+      `atol` is unused, since a linear model has no separation scale.
     - `body`: central body constants; differentiable.
     - `rtol`: relative accuracy of each step, for the leader relative to its orbit (r,
       v, h, 1 rad) and for each follower relative to its own initial separation.
@@ -186,6 +196,10 @@ def propagate(
       trajectory whose `result` says so (its states after the failure are not valid).
     - `progress_meter`: e.g. `diffrax.TqdmProgressMeter()` for long runs.
     - `dt0`: initial step, s; chosen automatically by default.
+    - `step_to_outputs`: end solver steps exactly on the output times (default), so every
+      output carries the controlled accuracy. `False` interpolates between steps
+      instead, which is cheaper for output grids much denser than the steps but adds an
+      uncontrolled interpolation error (up to a few mm at 50 km near a low perigee).
 
     **Returns:** a `Trajectory`.
 
@@ -193,8 +207,8 @@ def propagate(
     static options do not recompile. It is differentiable in `leader0`, `rel0` and
     `body` and may be vmapped over scenarios.
     """
-    if model != "nonlinear":
-        raise ValueError(f"model must be 'nonlinear', got {model!r}")
+    if model not in ("nonlinear", "linear"):
+        raise ValueError(f"model must be 'nonlinear' or 'linear', got {model!r}")
     leader0 = jnp.asarray(leader0)
     rel0 = jnp.asarray(rel0)
     if leader0.shape != (6,):
@@ -209,9 +223,21 @@ def propagate(
     dtype = jnp.result_type(leader0, rel, ts)
     leader0, rel, ts = (x.astype(dtype) for x in (leader0, rel, ts))
     solver = diffrax.Dopri8() if solver is None else solver
+    if model == "linear":
+        from ._linear import _solve_stm  # _linear imports this module's checks
+
+        ts_out, leader, stm, num_steps, result = _solve_stm(
+            leader0, ts, body, float(rtol), solver, max_steps, _adjoint(adjoint), throw,
+            progress_meter or diffrax.NoProgressMeter(), dt0, bool(step_to_outputs),
+        )
+        relative = jnp.einsum("tij,nj->tni", stm, rel)
+        if single:
+            relative = relative[:, 0]
+        return Trajectory(ts_out, leader, relative, num_steps, result)
     ts_out, leader, relative, num_steps, result = _solve_nonlinear(
         leader0, rel, ts, body, float(rtol), float(atol), solver, max_steps,
         _adjoint(adjoint), throw, progress_meter or diffrax.NoProgressMeter(), dt0,
+        bool(step_to_outputs),
     )
     if single:
         relative = relative[:, 0]
