@@ -101,7 +101,7 @@ def _plot_relative(rel, path):
     pairs = [(1, 0, "y along-track (km)", "x radial (km)"),
              (1, 2, "y along-track (km)", "z cross-track (km)"),
              (0, 2, "x radial (km)", "z cross-track (km)")]
-    for ax, (i, j, xl, yl) in zip(axes, pairs):
+    for ax, (i, j, xl, yl) in zip(axes, pairs, strict=True):
         for k in range(rel.shape[1]):
             ax.plot(rel[:, k, i], rel[:, k, j], lw=0.8, label=f"follower {k}")
             ax.plot(rel[0, k, i], rel[0, k, j], "k.", ms=4)

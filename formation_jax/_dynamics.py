@@ -101,12 +101,12 @@ def follower_derivative(
     d = x * (2 * r + x) + y**2 + z**2
     z_leader = r * si * st
     dz_eci = x * si * st + y * si * ct + z * ci
-    z_j = z_leader + dz_eci
     inv_r3, inv_r5, inv_r7 = r**-3, r**-5, r**-7
     g3, g5, g7 = (_inv_pow_diff(r, d, n) for n in (3, 5, 7))
     eta2 = mu * inv_r3 + k * inv_r5 - 5 * k * z_leader**2 * inv_r7
     # eta_j^2 - eta^2 and zeta_j - zeta, expanded around the leader.
-    d_eta2 = mu * g3 + k * g5 - 5 * k * (dz_eci * (2 * z_leader + dz_eci) * (inv_r7 + g7) + z_leader**2 * g7)
+    d_z2 = dz_eci * (2 * z_leader + dz_eci)  # r_jZ^2 - Z^2
+    d_eta2 = mu * g3 + k * g5 - 5 * k * (d_z2 * (inv_r7 + g7) + z_leader**2 * g7)
     d_zeta = 2 * k * (dz_eci * (inv_r5 + g5) + z_leader * g5)
     eta_j2 = eta2 + d_eta2
 

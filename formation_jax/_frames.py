@@ -81,7 +81,9 @@ def check_leader(leader, body: Body, name: str = "leader"):
     leader = require(leader, h <= 0, f"{name}: angular momentum h must be > 0 km^2/s", shown=h)
     p = h**2 / body.mu
     ecc = jnp.hypot(p / r - 1.0, vx * h / body.mu)
-    leader = require(leader, ecc >= 1, f"{name}: orbit must be elliptic, eccentricity e < 1", shown=ecc)
+    leader = require(
+        leader, ecc >= 1, f"{name}: orbit must be elliptic, eccentricity e < 1", shown=ecc
+    )
     r_perigee = p / (1.0 + ecc)
     leader = require(
         leader,

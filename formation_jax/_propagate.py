@@ -37,7 +37,7 @@ class Trajectory(eqx.Module):
 
     ts: Float[Array, " T"]
     leader: Float[Array, "T 6"]
-    relative: Float[Array, "T *N 6"]
+    relative: Float[Array, "T *N 6"]  # noqa: F821
     num_steps: Int[Array, ""]
     result: diffrax.RESULTS
 
@@ -46,7 +46,7 @@ class Trajectory(eqx.Module):
         """Boolean array: True where the solve reached the final time."""
         return self.result == diffrax.RESULTS.successful
 
-    def separation(self) -> Float[Array, "T *N"]:
+    def separation(self) -> Float[Array, "T *N"]:  # noqa: F821
         """Distance of each follower from the leader, km."""
         return jnp.linalg.norm(self.relative[..., :3], axis=-1)
 
@@ -136,7 +136,9 @@ def check_times(ts):
         raise ValueError(f"ts must be a 1-d array of at least 2 times, got shape {ts.shape}")
     ts = require_finite(ts, "ts")
     steps = jnp.diff(ts)
-    return require(ts, steps <= 0, "ts must be strictly increasing; step ts[i+1] - ts[i]", shown=steps)
+    return require(
+        ts, steps <= 0, "ts must be strictly increasing; step ts[i+1] - ts[i]", shown=steps
+    )
 
 
 def check_relative(rel0, leader0, body, name="rel0"):

@@ -1,0 +1,526 @@
+"""Monte Carlo dispersion analysis of a formation, chunked and sharded over devices.
+
+Each sample i draws its initial leader and follower states with the key
+`jax.random.fold_in(key, i)`, so a campaign is reproducible with the key and draws the
+same samples whatever the chunk size or the number of devices. Chunks have a fixed
+shape (the last is padded and masked), are jit-compiled once, and fold into running
+statistics, so memory is bounded by the chunk, not by the number of samples: nothing
+of size (n_samples, T) is ever stored.
+"""
+
+from collections.abc import Callable
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from ._body import EARTH, Body
+from ._elements import _elements_to_plane, leader_elements
+from ._propagate import (
+    DEFAULT_ATOL,
+    DEFAULT_MAX_STEPS,
+    DEFAULT_RTOL,
+    check_relative,
+    check_times,
+    propagate,
+)
+from ._frames import check_leader
+
+# Failure codes are bit flags: one sample may fail for several reasons.
+FAIL_INPUT = 1  # sampled initial state invalid: non-finite, not an elliptic orbit
+#                 above the surface, or a follower inside the body
+FAIL_SOLVER = 2  # the solver did not reach ts[-1] (e.g. max_steps), see Trajectory.result
+FAIL_NONFINITE = 4  # NaN or inf in the propagated states
+FAIL_SURFACE = 8  # leader or a follower at or below the body's surface at an output time
+
+_REASONS = {
+    FAIL_INPUT: "invalid initial state",
+    FAIL_SOLVER: "solver failure",
+    FAIL_NONFINITE: "non-finite state",
+    FAIL_SURFACE: "below the surface",
+}
+
+
+def failure_reasons(code: int) -> str:
+    """Human-readable reasons of a Monte Carlo failure code (bit flags, `FAIL_*`)."""
+    code = int(code)
+    return ", ".join(text for bit, text in _REASONS.items() if code & bit) or "ok"
+
+
+# --------------------------------------------------------------------------- samplers
+
+
+def _psd_sqrt(cov, name, shape):
+    """A square root S with S S^T = cov, allowing singular (PSD) covariances."""
+    cov = jnp.asarray(cov)
+    if cov.shape[-2:] != (6, 6) or cov.shape not in shape:
+        raise ValueError(f"{name} must have shape {' or '.join(map(str, shape))}, got {cov.shape}")
+    c = np.asarray(cov, dtype=np.float64)
+    if not np.all(np.isfinite(c)):
+        raise ValueError(f"{name} must be finite")
+    asym = np.max(np.abs(c - np.swapaxes(c, -1, -2)))
+    scale = max(np.max(np.abs(c)), np.finfo(np.float64).tiny)
+    if asym > 1e-10 * scale:
+        raise ValueError(f"{name} must be symmetric, max |C - C^T| = {asym:.3g}")
+    w, v = np.linalg.eigh(0.5 * (c + np.swapaxes(c, -1, -2)))
+    # Tolerance relative to each matrix's own largest eigenvalue.
+    tol = 1e-10 * np.maximum(np.max(np.abs(w), axis=-1, keepdims=True), np.finfo(float).tiny)
+    if np.any(w < -tol):
+        raise ValueError(f"{name} must be positive semi-definite, min eigenvalue {w.min():.3g}")
+    root = v * np.sqrt(np.clip(w, 0.0, None))[..., None, :]
+    return jnp.asarray(root, dtype=cov.dtype if jnp.issubdtype(cov.dtype, jnp.floating) else None)
+
+
+class GaussianSampler(eqx.Module):
+    """Gaussian dispersions about a nominal formation; `sampler(key, index)` draws one
+    sample `(leader (6,), rel (N, 6))`.
+
+    Build with `gaussian_sampler`. The leader is dispersed in its state (r, vx, h, raan,
+    inc, theta) or in its osculating elements (a, e, i, raan, argp, nu); each follower
+    independently in its LVLH relative state (x, y, z, x', y', z'), about the nominal
+    relative state and relative to the *dispersed* leader.
+    """
+
+    leader0: Array
+    rel0: Array
+    leader_root: Array | None
+    element_root: Array | None
+    rel_root: Array | None
+    body: Body
+
+    def __call__(self, key, index):
+        del index
+        k_leader, k_rel = jax.random.split(key)
+        leader = self.leader0
+        if self.leader_root is not None:
+            leader = leader + self.leader_root @ jax.random.normal(k_leader, (6,), leader.dtype)
+        if self.element_root is not None:
+            d = self.element_root @ jax.random.normal(k_leader, (6,), leader.dtype)
+            a, e, inc, raan, argp, nu = (x + dx for x, dx in
+                                         zip(leader_elements(self.leader0, self.body), d))
+            # No validation here: an impossible draw (e >= 1, a <= 0) gives NaN or an
+            # invalid leader, which monte_carlo reports as FAIL_INPUT.
+            r, v_r, v_t = _elements_to_plane(a, e, nu, self.body.mu)
+            leader = jnp.stack([r, v_r, r * v_t, raan, inc, argp + nu])
+        rel = self.rel0
+        if self.rel_root is not None:
+            noise = jax.random.normal(k_rel, rel.shape, rel.dtype)
+            rel = rel + jnp.einsum("...ij,...j->...i", self.rel_root, noise)
+        return leader, rel
+
+
+def gaussian_sampler(
+    leader0: Float[ArrayLike, "6"],
+    rel0: Float[ArrayLike, "N 6"],
+    *,
+    leader_cov: Float[ArrayLike, "6 6"] | None = None,
+    rel_cov: Float[ArrayLike, "*N 6 6"] | None = None,
+    leader_element_cov: Float[ArrayLike, "6 6"] | None = None,
+    body: Body = EARTH,
+) -> GaussianSampler:
+    """A Gaussian sampler for `monte_carlo`.
+
+    **Arguments:**
+
+    - `leader0` `(6,)`, `rel0` `(N, 6)`: the nominal formation.
+    - `leader_cov`: covariance `(6, 6)` of the leader state (r km, vx km/s, h km^2/s,
+      raan, inc, theta rad).
+    - `leader_element_cov`: alternatively, covariance `(6, 6)` of the leader's osculating
+      elements (a km, e, i, raan, argp, nu rad). Not with `leader_cov`.
+    - `rel_cov`: covariance of each follower's LVLH relative state (km, km/s), `(6, 6)`
+      for all or `(N, 6, 6)` per follower; followers are drawn independently.
+
+    Covariances must be symmetric positive semi-definite (zero variances are allowed).
+    """
+    leader0 = jnp.asarray(leader0)
+    rel0 = jnp.atleast_2d(jnp.asarray(rel0))
+    n = rel0.shape[0]
+    if leader_cov is not None and leader_element_cov is not None:
+        raise ValueError("give leader_cov or leader_element_cov, not both")
+    leader_root = None if leader_cov is None else _psd_sqrt(leader_cov, "leader_cov", [(6, 6)])
+    element_root = (
+        None if leader_element_cov is None
+        else _psd_sqrt(leader_element_cov, "leader_element_cov", [(6, 6)])
+    )
+    rel_root = None
+    if rel_cov is not None:
+        rel_root = _psd_sqrt(rel_cov, "rel_cov", [(6, 6), (n, 6, 6)])
+        rel_root = jnp.broadcast_to(rel_root, (n, 6, 6))
+    dtype = jnp.result_type(leader0, rel0, float)
+    cast = lambda x: None if x is None else jnp.asarray(x, dtype)  # noqa: E731
+    body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
+    return GaussianSampler(cast(leader0), cast(rel0), cast(leader_root), cast(element_root),
+                           cast(rel_root), body)
+
+
+# ---------------------------------------------------------------------- per sample
+
+
+def _valid_initial(leader, rel, body):
+    """Trace-time version of the checks `propagate` makes, as a boolean (no raising)."""
+    r, vx, h = leader[0], leader[1], leader[2]
+    finite = jnp.all(jnp.isfinite(leader)) & jnp.all(jnp.isfinite(rel))
+    p = h**2 / body.mu
+    ecc = jnp.hypot(p / r - 1.0, vx * h / body.mu)
+    leader_ok = (r > 0) & (h > 0) & (ecc < 1) & (p / (1 + ecc) > body.radius)
+    r_f = jnp.linalg.norm(rel[:, :3] + jnp.stack([r, 0.0, 0.0]), axis=-1)
+    return finite & leader_ok & jnp.all(r_f > body.radius)
+
+
+def _one_sample(index, key, sampler, leader0, rel0, ts, body, options):
+    leader_s, rel_s = sampler(jax.random.fold_in(key, index), index)
+    leader_s = jnp.asarray(leader_s, leader0.dtype)
+    rel_s = jnp.broadcast_to(jnp.asarray(rel_s, rel0.dtype), rel0.shape)
+    ok_in = _valid_initial(leader_s, rel_s, body)
+    # A bad draw is replaced by the nominal, which propagates safely, and flagged: one
+    # sample must not abort the chunk.
+    leader_s = jnp.where(ok_in, leader_s, leader0)
+    rel_s = jnp.where(ok_in, rel_s, rel0)
+    traj = propagate(leader_s, rel_s, ts, body=body, adjoint="forward", throw=False, **options)
+    rel, leader = traj.relative, traj.leader
+    finite = jnp.all(jnp.isfinite(rel)) & jnp.all(jnp.isfinite(leader))
+    r_l = leader[:, 0]
+    r_f = jnp.linalg.norm(rel[..., :3] + jnp.stack(
+        [r_l, jnp.zeros_like(r_l), jnp.zeros_like(r_l)], -1)[:, None, :], axis=-1)
+    above = jnp.all(r_l > body.radius) & jnp.all(r_f > body.radius)
+    code = (
+        jnp.where(ok_in, 0, FAIL_INPUT)
+        | jnp.where(traj.succeeded, 0, FAIL_SOLVER)
+        | jnp.where(finite, 0, FAIL_NONFINITE)
+        | jnp.where(above | ~finite, 0, FAIL_SURFACE)
+    )
+    sep = jnp.linalg.norm(rel[..., :3], axis=-1)  # (T, N)
+    n = rel.shape[1]
+    if n > 1:
+        rho = rel[..., :3]
+        d = jnp.linalg.norm(rho[:, :, None, :] - rho[:, None, :, :], axis=-1)
+        iu, ju = np.triu_indices(n, 1)
+        min_follower = jnp.min(d[:, iu, ju])
+    else:
+        min_follower = jnp.asarray(jnp.inf, rel.dtype)
+    return rel, sep, code.astype(jnp.int32), jnp.min(sep, axis=0), min_follower
+
+
+# ------------------------------------------------------------------ running statistics
+
+
+class _Running(eqx.Module):
+    count: Array  # valid samples so far
+    mean: Array  # (T, N, 6)
+    m2: Array  # (T, N, 6, 6): sum of outer products of deviations from the mean
+    sep_min: Array  # (T, N)
+    sep_max: Array
+    lo: Array  # (T, N): histogram range, fixed by the first chunk with a valid sample
+    hi: Array
+    have_range: Array
+    hist: Array  # (T, N, bins + 2): under- and overflow at the ends
+
+
+def _init_running(T, N, bins, dtype):
+    z = jnp.zeros((T, N), dtype)
+    return _Running(
+        jnp.zeros((), dtype), jnp.zeros((T, N, 6), dtype), jnp.zeros((T, N, 6, 6), dtype),
+        z + jnp.inf, z - jnp.inf, z, z, jnp.zeros((), bool),
+        jnp.zeros((T, N, bins + 2), jnp.int32),
+    )
+
+
+def _merge(state: _Running, rel, sep, ok):
+    """Fold one chunk into the running statistics (Chan et al. parallel update)."""
+    w = ok.astype(rel.dtype)
+    n_b = jnp.sum(w)
+    safe_n_b = jnp.maximum(n_b, 1.0)
+    mean_b = jnp.einsum("c,c...->...", w, rel) / safe_n_b
+    dev = (rel - mean_b) * w[:, None, None, None]
+    m2_b = jnp.einsum("ctni,ctnj->tnij", dev, dev)
+    n = state.count + n_b
+    delta = mean_b - state.mean
+    frac = jnp.where(n > 0, n_b / jnp.maximum(n, 1.0), 0.0)
+    mean = state.mean + delta * frac
+    m2 = state.m2 + m2_b + jnp.einsum("tni,tnj->tnij", delta, delta) * state.count * frac
+
+    okb = ok[:, None, None]
+    sep_min = jnp.minimum(state.sep_min, jnp.min(jnp.where(okb, sep, jnp.inf), axis=0))
+    sep_max = jnp.maximum(state.sep_max, jnp.max(jnp.where(okb, sep, -jnp.inf), axis=0))
+
+    # The histogram spans the first valid chunk's range widened by twice its width on
+    # each side; anything outside lands in the end bins and is still counted.
+    c_min = jnp.min(jnp.where(okb, sep, jnp.inf), axis=0)
+    c_max = jnp.max(jnp.where(okb, sep, -jnp.inf), axis=0)
+    width = c_max - c_min
+    pad = 2.0 * width + 1e-9 * jnp.abs(c_max) + 1e-12
+    set_now = (~state.have_range) & (n_b > 0)
+    lo = jnp.where(set_now, c_min - pad, state.lo)
+    hi = jnp.where(set_now, c_max + pad, state.hi)
+    bins = state.hist.shape[-1] - 2
+    pos = (sep - lo) / (hi - lo) * bins
+    b = jnp.where(pos < 0, 0, jnp.where(pos >= bins, bins + 1, 1 + jnp.floor(pos)))
+    b = jnp.where(jnp.isfinite(pos), b, bins + 1).astype(jnp.int32)
+    T, N = sep.shape[1:]
+    t_idx = jnp.broadcast_to(jnp.arange(T)[None, :, None], sep.shape)
+    n_idx = jnp.broadcast_to(jnp.arange(N)[None, None, :], sep.shape)
+    hist = state.hist.at[t_idx, n_idx, b].add(jnp.broadcast_to(okb, sep.shape).astype(jnp.int32))
+    return _Running(n, mean, m2, sep_min, sep_max, lo, hi, state.have_range | (n_b > 0), hist)
+
+
+@eqx.filter_jit
+def _run_chunk(state, start, n_samples, key, sampler, leader0, rel0, ts, body, options,
+               chunk_size, mesh):
+    index = start + jnp.arange(chunk_size)
+    spec = P(mesh.axis_names[0])
+    index = jax.lax.with_sharding_constraint(index, NamedSharding(mesh, spec))
+
+    def local(idx):
+        return jax.vmap(_one_sample, in_axes=(0,) + (None,) * 7)(
+            idx, key, sampler, leader0, rel0, ts, body, options
+        )
+
+    # shard_map, not a plain sharded vmap: each device runs its own adaptive while loop
+    # and stops when its own samples are done, with no cross-device sync per step.
+    rel, sep, code, min_leader, min_follower = jax.shard_map(
+        local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
+    )(index)
+    in_run = index < n_samples
+    code = jnp.where(in_run, code, 0)
+    ok = in_run & (code == 0)
+    state = _merge(state, rel, sep, ok)
+    replicated = NamedSharding(mesh, P())
+    small = jax.lax.with_sharding_constraint((code, min_leader, min_follower), replicated)
+    return state, small
+
+
+# ------------------------------------------------------------------------- result
+
+
+class MonteCarloResult(eqx.Module):
+    """Statistics of a Monte Carlo campaign. Failed samples are excluded from every
+    statistic and listed in `failed_indices` with their `failure_codes`.
+
+    **Fields** (`T` output times, `N` followers, `n` = `n_samples`):
+
+    - `ts` `(T,)` s; `n_samples`; `n_ok`: samples that entered the statistics.
+    - `mean` `(T, N, 6)`, `cov` `(T, N, 6, 6)`: sample mean and (unbiased) covariance of
+      each follower's LVLH relative state, km and km/s.
+    - `percentiles` `(P,)` and `separation_percentiles` `(P, T, N)`: percentiles of the
+      follower-leader distance, km, from a streaming histogram (`histogram_bins` bins
+      over the first chunk's range widened 5-fold, interpolated within a bin; values
+      beyond it are kept in end bins bounded by the exact extremes).
+    - `separation_min`, `separation_max` `(T, N)`: exact extremes over valid samples.
+    - `min_leader_distance` `(n, N)`: per sample, the smallest distance of each follower
+      from the leader over the output times, km; NaN for failed samples.
+    - `min_follower_distance` `(n,)`: per sample, the smallest distance between any two
+      followers over the output times, km; NaN for failed samples or N = 1.
+    - `failed_indices` `(n_failed,)`, `failure_codes` `(n_failed,)`: bit flags `FAIL_*`;
+      `failure_reasons(code)` spells them out.
+
+    Distances are sampled at `ts` only: choose output times fine enough to resolve a
+    close approach.
+    """
+
+    ts: np.ndarray
+    n_samples: int
+    n_ok: int
+    mean: np.ndarray
+    cov: np.ndarray
+    percentiles: np.ndarray
+    separation_percentiles: np.ndarray
+    separation_min: np.ndarray
+    separation_max: np.ndarray
+    min_leader_distance: np.ndarray
+    min_follower_distance: np.ndarray
+    failed_indices: np.ndarray
+    failure_codes: np.ndarray
+
+    @property
+    def n_failed(self) -> int:
+        return int(self.failed_indices.size)
+
+    def failures(self) -> list[tuple[int, str]]:
+        """`(sample index, reasons)` for every failed sample."""
+        return [(int(i), failure_reasons(c)) for i, c in
+                zip(self.failed_indices, self.failure_codes)]
+
+    def collision_probability(self, distance_km: float, *, with_leader: bool = True,
+                              between_followers: bool = True) -> float:
+        """Fraction of valid samples in which some pair came within `distance_km` at an
+        output time (followers with the leader and/or with each other)."""
+        ok = np.ones(self.n_samples, bool)
+        ok[self.failed_indices] = False
+        hit = np.zeros(self.n_samples, bool)
+        if with_leader:
+            hit |= np.any(self.min_leader_distance < distance_km, axis=-1)
+        if between_followers:
+            hit |= self.min_follower_distance < distance_km
+        return float(np.sum(hit & ok) / max(np.sum(ok), 1))
+
+
+def _histogram_percentiles(hist, lo, hi, smin, smax, qs):
+    """Percentiles from per-(t, j) histograms with linear interpolation in each bin."""
+    bins = hist.shape[-1] - 2
+    inner = lo[..., None] + (hi - lo)[..., None] * np.arange(bins + 1) / bins
+    # Edges of the under-/overflow bins are the exact extremes (clipped to the range).
+    edges = np.concatenate(
+        [np.minimum(smin, lo)[..., None], inner, np.maximum(smax, hi)[..., None]], axis=-1
+    )
+    cum = np.concatenate([np.zeros(hist.shape[:-1] + (1,)), np.cumsum(hist, -1)], -1)
+    total = cum[..., -1]
+    out = np.full((len(qs),) + hist.shape[:-1], np.nan)
+    for k, q in enumerate(qs):
+        target = q / 100.0 * total
+        for idx in np.ndindex(hist.shape[:-1]):
+            if total[idx] == 0:
+                continue
+            out[(k,) + idx] = np.interp(target[idx], cum[idx], edges[idx])
+    return out
+
+
+def _mesh(devices):
+    devices = jax.devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("devices must name at least one device")
+    return Mesh(np.array(devices), ("samples",))
+
+
+def monte_carlo(
+    leader0: Float[ArrayLike, "6"],
+    rel0: Float[ArrayLike, "N 6"],
+    ts: Float[ArrayLike, " T"],
+    key: ArrayLike,
+    n_samples: int,
+    *,
+    leader_cov: Float[ArrayLike, "6 6"] | None = None,
+    rel_cov: Float[ArrayLike, "*N 6 6"] | None = None,
+    leader_element_cov: Float[ArrayLike, "6 6"] | None = None,
+    sampler: Callable | None = None,
+    chunk_size: int = 1024,
+    body: Body = EARTH,
+    percentiles=(1.0, 5.0, 50.0, 95.0, 99.0),
+    histogram_bins: int = 4096,
+    devices=None,
+    progress: bool = True,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    solver: diffrax.AbstractSolver | None = None,
+    max_steps: int = DEFAULT_MAX_STEPS,
+    dt0: float | None = None,
+) -> MonteCarloResult:
+    """Monte Carlo dispersion analysis of a formation.
+
+    **Arguments:**
+
+    - `leader0` `(6,)`, `rel0` `(N, 6)` (or `(6,)`): the nominal formation, as `propagate`.
+    - `ts` `(T,)`: output times, s; statistics are given at each.
+    - `key`: a `jax.random` key. Sample `i` uses `jax.random.fold_in(key, i)`: the same
+      samples for any `chunk_size` or number of devices.
+    - `n_samples`: number of samples.
+    - `leader_cov`, `rel_cov`, `leader_element_cov`: Gaussian dispersions, see
+      `gaussian_sampler`.
+    - `sampler`: instead, a function `sampler(key, index) -> (leader (6,), rel (N, 6))`
+      drawing sample `index` (a traced int) from its `key`; JAX-traceable. Pass the same
+      function object again to reuse the compiled chunk.
+    - `chunk_size`: samples per compiled chunk (rounded up to a multiple of the number of
+      devices). Memory scales with it: roughly `chunk_size * T * N * 6 * 8` bytes times a
+      small factor, independent of `n_samples` apart from the per-sample minimum
+      distances `(n_samples, N)`.
+    - `percentiles`: of separation, in percent.
+    - `histogram_bins`: resolution of the streaming percentile histogram.
+    - `devices`: devices to shard the sample axis over; default `jax.devices()`.
+    - `progress`: show a tqdm bar over chunks.
+    - solver options as `propagate`.
+
+    **Failures.** A sample whose initial state is invalid (non-finite, not an elliptic
+    orbit above the surface, or a follower inside the body), whose solve fails (e.g.
+    `max_steps`), whose states turn non-finite, or which puts a satellite below the
+    surface at an output time is excluded from the statistics and reported by index in
+    `failed_indices` / `failure_codes`; the others are kept.
+
+    **Scale-out.** The sample axis of every chunk lives on a 1-d `jax.sharding.Mesh` over
+    `devices`, and each device propagates its share with `jax.shard_map`; the
+    statistics are reduced across devices inside the same compiled chunk. The same call
+    therefore runs on one CPU, on several CPU devices (set
+    `XLA_FLAGS=--xla_force_host_platform_device_count=K` before importing jax), on GPUs,
+    and on several hosts: call `jax.distributed.initialize()` in every process first and
+    run the same script everywhere with the same key; `jax.devices()` then lists the
+    devices of all hosts and every process receives the same result.
+
+    **Returns:** a `MonteCarloResult`.
+    """
+    leader0 = jnp.asarray(leader0)
+    if leader0.shape != (6,):
+        raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
+    leader0 = check_leader(leader0, body, "leader0")
+    rel0 = jnp.atleast_2d(check_relative(jnp.asarray(rel0), leader0, body))
+    ts = check_times(ts)
+    if int(n_samples) != n_samples or n_samples < 1:
+        raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
+    if int(chunk_size) != chunk_size or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    if histogram_bins < 2:
+        raise ValueError(f"histogram_bins must be >= 2, got {histogram_bins!r}")
+    qs = np.asarray(percentiles, dtype=float).reshape(-1)
+    if np.any((qs < 0) | (qs > 100)):
+        raise ValueError(f"percentiles must lie in [0, 100], got {percentiles!r}")
+    dispersions = [leader_cov, rel_cov, leader_element_cov]
+    if sampler is None:
+        if all(c is None for c in dispersions):
+            raise ValueError("give a sampler or at least one of leader_cov, rel_cov, "
+                             "leader_element_cov")
+        sampler = gaussian_sampler(leader0, rel0, leader_cov=leader_cov, rel_cov=rel_cov,
+                                   leader_element_cov=leader_element_cov, body=body)
+    elif any(c is not None for c in dispersions):
+        raise ValueError("give either a sampler or covariances, not both")
+
+    dtype = jnp.result_type(leader0, rel0, ts, float)
+    leader0, rel0, ts = (x.astype(dtype) for x in (leader0, rel0, ts))
+    body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
+    options = dict(rtol=float(rtol), atol=float(atol), solver=solver, max_steps=max_steps,
+                   dt0=dt0)
+    mesh = _mesh(devices)
+    n_dev = mesh.devices.size
+    n_samples = int(n_samples)
+    chunk = -(-min(int(chunk_size), n_samples) // n_dev) * n_dev
+    n_chunks = -(-n_samples // chunk)
+    T, N = ts.shape[0], rel0.shape[0]
+
+    replicated = NamedSharding(mesh, P())
+    state = jax.device_put(_init_running(T, N, int(histogram_bins), dtype), replicated)
+    codes = np.zeros(n_samples, np.int32)
+    min_leader = np.empty((n_samples, N))
+    min_follower = np.empty(n_samples)
+    starts = range(0, n_samples, chunk)
+    if progress:
+        from tqdm.auto import tqdm
+
+        starts = tqdm(starts, total=n_chunks, desc="Monte Carlo", unit="chunk")
+    n_total = jnp.asarray(n_samples)
+    for start in starts:
+        state, (c, ml, mf) = _run_chunk(
+            state, jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body,
+            options, chunk, mesh,
+        )
+        stop = min(start + chunk, n_samples)
+        codes[start:stop] = np.asarray(c)[: stop - start]
+        min_leader[start:stop] = np.asarray(ml)[: stop - start]
+        min_follower[start:stop] = np.asarray(mf)[: stop - start]
+
+    failed = np.flatnonzero(codes)
+    min_leader[failed] = np.nan
+    min_follower[failed] = np.nan
+    if N == 1:
+        min_follower[:] = np.nan
+    s = jax.tree.map(np.asarray, state)
+    n_ok = int(round(float(s.count)))
+    cov = s.m2 / (n_ok - 1) if n_ok > 1 else np.full_like(s.m2, np.nan)
+    mean = s.mean if n_ok > 0 else np.full_like(s.mean, np.nan)
+    sep_pct = _histogram_percentiles(s.hist, s.lo, s.hi, s.sep_min, s.sep_max, qs)
+    sep_min = np.where(n_ok > 0, s.sep_min, np.nan)
+    sep_max = np.where(n_ok > 0, s.sep_max, np.nan)
+    return MonteCarloResult(
+        np.asarray(ts), n_samples, n_ok, mean, cov, qs, sep_pct, sep_min, sep_max,
+        min_leader, min_follower, failed, codes[failed],
+    )
