@@ -40,6 +40,8 @@ def _demo_formation(alt_km, inc_deg, radius_km, n_followers):
 
 def demo(args) -> int:
     _enable_x64()
+    if args.plot:
+        _require_matplotlib()
     import diffrax
     import jax.numpy as jnp
     import numpy as np
@@ -89,6 +91,13 @@ def demo(args) -> int:
         _plot_relative(rel, args.plot)
         print(f"Figure of the relative orbits written to {args.plot}")
     return 0
+
+
+def _require_matplotlib():
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        sys.exit("--plot needs matplotlib: pip install 'formation-jax[plot]'")
 
 
 def _plot_relative(rel, path):
