@@ -161,3 +161,142 @@ def propagate_eci_extended(r0, v0, ts, mu=MU, re=RE, j2=J2, tol=1e-19):
         rs.append(states[:, :3])
         vs.append(states[:, 3:])
     return np.stack(rs, 1), np.stack(vs, 1)
+
+
+def kepler_propagate(r0, v0, ts, mu=MU):
+    """Closed-form two-body motion: ECI states at times ts (from ts[0]) of satellites
+    with ECI states r0, v0 (M, 3) at ts[0], through Kepler's equation in the
+    eccentric-anomaly change and the Lagrange f and g coefficients (no element angles,
+    so nothing is singular at e = 0 or i = 0). Elliptic orbits only.
+    Returns r, v of shape (T, M, 3)."""
+    r0, v0 = np.atleast_2d(np.asarray(r0, float)), np.atleast_2d(np.asarray(v0, float))
+    dt = np.asarray(ts, float)[:, None] - float(ts[0])  # (T, 1)
+    rn0 = np.linalg.norm(r0, axis=-1)  # (M,)
+    a = 1.0 / (2.0 / rn0 - np.sum(v0 * v0, -1) / mu)
+    assert np.all(a > 0), "kepler_propagate: orbit not elliptic"
+    n = np.sqrt(mu / a**3)
+    sigma = np.sum(r0 * v0, -1) / np.sqrt(mu)  # r0 . v0 / sqrt(mu)
+    c0, s0 = 1.0 - rn0 / a, sigma / np.sqrt(a)  # e cos E0, e sin E0
+    # Remove whole orbits first so that the Newton iteration works on an angle < 2 pi.
+    period = 2 * np.pi / n
+    k = np.floor(dt / period)
+    tau = dt - k * period
+    m = n * tau  # (T, M)
+    de = m + 0.0
+    for _ in range(60):
+        f = de - c0 * np.sin(de) + s0 * (1 - np.cos(de)) - m
+        fp = 1 - c0 * np.cos(de) + s0 * np.sin(de)
+        step = f / fp
+        de = de - step
+        if np.max(np.abs(step)) < 1e-15:
+            break
+    cde, sde = np.cos(de), np.sin(de)
+    rn = a + (rn0 - a) * cde + sigma * np.sqrt(a) * sde
+    f = 1 - a / rn0 * (1 - cde)
+    g = tau - (de - sde) / n
+    fdot = -np.sqrt(mu * a) / (rn * rn0) * sde
+    gdot = 1 - a / rn * (1 - cde)
+    r = f[..., None] * r0 + g[..., None] * v0
+    v = fdot[..., None] * r0 + gdot[..., None] * v0
+    return r, v
+
+
+def leader_state(r, v):
+    """(r, vx, h, raan, inc, theta) from ECI r, v (3,) by textbook vector formulas
+    (node vector; arccos for the inclination), for orbits that are not equatorial."""
+    r, v = np.asarray(r, float), np.asarray(v, float)
+    rn = np.linalg.norm(r)
+    hv = np.cross(r, v)
+    h = np.linalg.norm(hv)
+    inc = np.arccos(hv[2] / h)
+    node = np.cross([0.0, 0.0, 1.0], hv)
+    raan = np.arctan2(node[1], node[0])
+    node = node / np.linalg.norm(node)
+    theta = np.arctan2(np.cross(node, r) @ hv / h, node @ r)
+    return np.array([rn, r @ v / rn, h, raan, inc, theta])
+
+
+def bounded_followers(r_l, v_l, seps, seed, mu=MU):
+    """ECI states of followers at the given separations (km) from the leader, in random
+    directions, with random relative velocities of size ~ n * sep. Each follower's
+    speed is then rescaled to the leader's two-body energy, so that it keeps roughly
+    the leader's period and stays a formation (a random velocity of size n * sep would
+    otherwise drift ~ 6 pi sep per orbit)."""
+    rng = np.random.default_rng(seed)
+    a = 1 / (2 / np.linalg.norm(r_l) - v_l @ v_l / mu)
+    n = np.sqrt(mu / a**3)
+    energy = v_l @ v_l / 2 - mu / np.linalg.norm(r_l)
+    r_f, v_f = [], []
+    for sep in seps:
+        d = rng.normal(size=3)
+        u = rng.normal(size=3)
+        r = r_l + sep * d / np.linalg.norm(d)
+        v = v_l + n * sep * u / np.linalg.norm(u)
+        v = v * np.sqrt(2 * (energy + mu / np.linalg.norm(r))) / np.linalg.norm(v)
+        r_f.append(r)
+        v_f.append(v)
+    return np.array(r_f), np.array(v_f)
+
+
+def eci_from_lvlh(r_l, v_l, rel, mu=MU, re=RE, j2=J2):
+    """Inverse of `relative_lvlh`: follower ECI position and velocity from the leader's
+    ECI state r_l, v_l (3,) and LVLH relative states rel (..., 6) with rotating-frame
+    velocity: r_f = r_l + B^T rho, v_f = v_l + B^T (rho' + w x rho)."""
+    b = lvlh_basis(r_l, v_l)
+    w_x, w_z = frame_rate(r_l, v_l, mu, re, j2)
+    rel = np.asarray(rel, dtype=float)
+    rho, drho = rel[..., :3], rel[..., 3:]
+    w = np.broadcast_to(np.array([w_x, 0.0, w_z]), rho.shape)
+    r_f = r_l + rho @ b
+    v_f = v_l + (drho + np.cross(w, rho)) @ b
+    return r_f, v_f
+
+
+def argument_of_latitude(r, v):
+    """Unwrapped argument of latitude (rad) of ECI states r, v (T, 3), measured from the
+    ascending node, from the node vector and h by cross products."""
+    h = np.cross(r, v)
+    node = np.cross([0.0, 0.0, 1.0], h)
+    node /= np.linalg.norm(node, axis=-1, keepdims=True)
+    ahead = np.cross(h / np.linalg.norm(h, axis=-1, keepdims=True), node)
+    return np.unwrap(np.arctan2(np.sum(r * ahead, -1), np.sum(r * node, -1)))
+
+
+def _offset_accel(rl, d, mu, re, j2):
+    """a(rl + d) - a(rl) in ECI, with the Kepler part factored so that nothing cancels:
+    -mu [d / |rf|^3 + rl (|rf|^-3 - |rl|^-3)]."""
+    rl2 = rl @ rl
+    q = (2 * (rl @ d) + d @ d) / rl2
+    inv3 = rl2**-1.5
+    diff3 = inv3 * np.expm1(-1.5 * np.log1p(q))
+    kepler = -mu * (d * (inv3 + diff3) + rl * diff3)
+
+    def j2_only(r):
+        return j2_accel(r, mu, re, j2) - j2_accel(r, mu, re, 0.0)
+
+    return kepler + j2_only(rl + d) - j2_only(rl)
+
+
+def relative_truth(r_l, v_l, r_f, v_f, ts, mu=MU, re=RE, j2=J2, rtol=3e-14):
+    """LVLH relative states (T, M, 6) of followers r_f, v_f (M, 3) about a leader r_l, v_l
+    (3,), from DOP853 on the leader and each follower's ECI offset (one solve per
+    follower, its offset converted with the leader of the same solve), with a
+    cancellation-free offset acceleration."""
+    r_f, v_f = np.atleast_2d(r_f), np.atleast_2d(v_f)
+    out = []
+    for rf, vf in zip(r_f, v_f):
+        def f(t, s):
+            rl, d = s[:3], s[6:9]
+            return np.concatenate(
+                [s[3:6], j2_accel(rl, mu, re, j2), s[9:12], _offset_accel(rl, d, mu, re, j2)]
+            )
+
+        y0 = np.concatenate([r_l, v_l, rf - r_l, vf - v_l])
+        atol = np.array([1e-12] * 3 + [1e-15] * 3 + [1e-12] * 3 + [1e-15] * 3)
+        sol = solve_ivp(f, (ts[0], ts[-1]), y0, method="DOP853", t_eval=ts, rtol=rtol,
+                        atol=atol)
+        assert sol.success
+        y = sol.y.T
+        rl, vl = y[:, :3], y[:, 3:6]
+        out.append(relative_lvlh(rl, vl, rl + y[:, 6:9], vl + y[:, 9:12], mu, re, j2))
+    return np.stack(out, 1)
