@@ -66,8 +66,14 @@ class RelativeOrbit(eqx.Module):
         a, b, al, be = self.radial_amplitude, self.cross_amplitude, self.phase, self.cross_phase
         sa, ca, sb, cb = jnp.sin(al), jnp.cos(al), jnp.sin(be), jnp.cos(be)
         return jnp.stack(
-            [a * sa, self.along_offset + 2 * a * ca, b * sb, n * a * ca, -2 * n * a * sa,
-             n * b * cb],
+            [
+                a * sa,
+                self.along_offset + 2 * a * ca,
+                b * sb,
+                n * a * ca,
+                -2 * n * a * sa,
+                n * b * cb,
+            ],
             axis=-1,
         )
 

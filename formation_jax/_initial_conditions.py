@@ -8,6 +8,7 @@ Hill/CW and Schweighart-Sedwick conditions drift by metres per orbit at 1 km, th
 mean-element ones by centimetres; `design_bounded` removes what is left.
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
@@ -42,7 +43,11 @@ def hcw_initial_conditions(
     """Hill-Clohessy-Wiltshire initial conditions: the geometry's positions at u = 0 and
     velocities of the CW solution with the leader's mean motion n = sqrt(mu/a^3), so
     that y'0 = -2 n x0 (no drift in the CW model)."""
-    leader0 = _check(leader0, geometry, body)
+    return _hcw(_check(leader0, geometry, body), geometry, body)
+
+
+@eqx.filter_jit
+def _hcw(leader0, geometry, body):
     a = leader_elements(leader0, body)[0]
     return geometry.hill_state(jnp.sqrt(body.mu / a**3))
 
@@ -54,7 +59,11 @@ def ss_initial_conditions(
     the in-plane velocity of the SS solution (frequency n sqrt(1 - s)) and
     y'0 = -2 n c x0, which removes the drift of the SS linear J2 model. The SS constants
     (s, c, n) are those of the leader's semi-major axis and inclination."""
-    leader0 = _check(leader0, geometry, body)
+    return _ss(_check(leader0, geometry, body), geometry, body)
+
+
+@eqx.filter_jit
+def _ss(leader0, geometry, body):
     a, _, inc = leader_elements(leader0, body)[:3]
     s, c, n, _ = schweighart_sedwick_constants(a, inc, body)
     g = geometry
@@ -146,6 +155,15 @@ def mean_element_initial_conditions(
     Meant for near-circular leaders (the relative-orbit relations are first order in e).
     """
     leader0 = _check(leader0, geometry, body)
+    if int(newton_iterations) != newton_iterations or newton_iterations < 0:
+        raise ValueError(
+            f"newton_iterations must be a non-negative integer, got {newton_iterations!r}"
+        )
+    return _mean_ic(leader0, geometry, body, int(newton_iterations))
+
+
+@eqx.filter_jit
+def _mean_ic(leader0, geometry, body, newton_iterations):
     a, e, inc, raan, argp, nu = leader_elements(leader0, body)
     osc = (a, e, inc, raan, argp, true_to_mean_anomaly(nu, e))
     am, em, im, raan_m, argp_m, m_m = osculating_to_mean(osc, body)
@@ -167,7 +185,9 @@ def mean_element_initial_conditions(
         a_f = a_f - (_along_rate(a_f, e_f, im + d_inc, jnp.cos(im), body) - target) / rate(a_f)
 
     leader_mean = (am, em, im, raan_m, argp_m, m_m)
-    follower_mean = _to_classical(a_f, th_m + d_th, im + d_inc, q1 + d_q1, q2 + d_q2, raan_m + d_raan)
+    follower_mean = _to_classical(
+        a_f, th_m + d_th, im + d_inc, q1 + d_q1, q2 + d_q2, raan_m + d_raan
+    )
     r_l, v_l = _eci_from_mean(leader_mean, body)
     r_f, v_f = _eci_from_mean(follower_mean, body)
     return relative_from_eci(r_l, v_l, r_f, v_f, body)
@@ -179,7 +199,10 @@ def _eci_from_mean(mean, body):
 
 
 def initial_conditions(
-    leader0: Float[ArrayLike, "6"], geometry: RelativeOrbit, method: str = "mean", body: Body = EARTH
+    leader0: Float[ArrayLike, "6"],
+    geometry: RelativeOrbit,
+    method: str = "mean",
+    body: Body = EARTH,
 ) -> Float[Array, "*N 6"]:
     """Analytical initial conditions by name: `"hcw"`, `"ss"` or `"mean"`."""
     table = {
@@ -190,4 +213,3 @@ def initial_conditions(
     if method not in table:
         raise ValueError(f"method must be one of {sorted(table)}, got {method!r}")
     return table[method](leader0, geometry, body)
-

@@ -8,6 +8,7 @@ follower: rel(t) = Phi(t, t0) rel(t0).
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
@@ -95,7 +96,16 @@ class LinearSTM(eqx.Module):
     def apply(self, rel0: Float[ArrayLike, "*N 6"]) -> Float[Array, "T *N 6"]:
         """Relative states at `ts` of followers starting at `rel0` (km, km/s) at
         `ts[0]`: one matrix product for any number of followers."""
-        return jnp.einsum("tij,...j->t...i", self.stm, jnp.asarray(rel0))
+        rel0 = jnp.asarray(rel0)
+        out = _apply_stm(self.stm, rel0.reshape(-1, 6))
+        return out.reshape(self.stm.shape[:1] + rel0.shape)
+
+
+@jax.jit
+def _apply_stm(stm: Float[Array, "T 6 6"], rel: Float[Array, "N 6"]) -> Float[Array, "T N 6"]:
+    # A fused elementwise sum writes the (T, N, 6) result in one pass; XLA's dot for this
+    # shape (a contraction of 6 with the output transposed) is ~3x slower on CPU.
+    return sum(stm[:, None, :, j] * rel[None, :, None, j] for j in range(6))
 
 
 class _STMState(eqx.Module):

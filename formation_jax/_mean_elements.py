@@ -12,6 +12,7 @@ flipped.
 Elements are `(a, e, i, raan, argp, M)`: km and rad, with the MEAN anomaly M.
 """
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
@@ -30,9 +31,12 @@ def mean_to_true_anomaly(m: ArrayLike, e: ArrayLike, iterations: int = 12) -> Ar
     (a fixed number of iterations, so it is differentiable and jittable; 12 converge to
     machine precision for e < 0.9)."""
     m, e = jnp.asarray(m), jnp.asarray(e)
-    ecc_anom = m + e * jnp.sin(m)
-    for _ in range(iterations):
-        ecc_anom = ecc_anom - (ecc_anom - e * jnp.sin(ecc_anom) - m) / (1 - e * jnp.cos(ecc_anom))
+
+    def newton(_, ecc_anom):
+        return ecc_anom - (ecc_anom - e * jnp.sin(ecc_anom) - m) / (1 - e * jnp.cos(ecc_anom))
+
+    m, e = jnp.broadcast_arrays(m, e)
+    ecc_anom = jax.lax.fori_loop(0, iterations, newton, m + e * jnp.sin(m))
     return 2 * jnp.arctan2(
         jnp.sqrt(1 + e) * jnp.sin(ecc_anom / 2), jnp.sqrt(1 - e) * jnp.cos(ecc_anom / 2)
     )
@@ -57,19 +61,31 @@ def _short_period_map(elements, gamma2):
 
     da = a * gamma2 * ((3 * th2 - 1) * (a_r**3 - 1 / eta**3) + 3 * (1 - th2) * a_r**3 * c2wf2)
     cubic = 3 * cf + 3 * e * cf**2 + e**2 * cf**3
-    de = 0.5 * eta**2 * (
-        gamma2 * ((3 * th2 - 1) / eta**6 * (e * eta + e / (1 + eta) + cubic)
-                  + 3 * (1 - th2) / eta**6 * (e + cubic) * c2wf2)
-        - g2p * (1 - th2) * (3 * c2wf + c2wf3)
+    de = (
+        0.5
+        * eta**2
+        * (
+            gamma2
+            * (
+                (3 * th2 - 1) / eta**6 * (e * eta + e / (1 + eta) + cubic)
+                + 3 * (1 - th2) / eta**6 * (e + cubic) * c2wf2
+            )
+            - g2p * (1 - th2) * (3 * c2wf + c2wf3)
+        )
     )
     di = 0.5 * g2p * th * sin_i * (3 * c2wf2 + 3 * e * c2wf + e * c2wf3)
     sin_sum = 3 * s2wf2 + 3 * e * s2wf + e * s2wf3
     draan = -0.5 * g2p * th * (6 * center - sin_sum)
     dlam = 0.25 * g2p * (-6 * (1 - 5 * th2) * center + (3 - 5 * th2) * sin_sum) + draan
     aer2 = (a_r * eta) ** 2
-    e_dm = -0.25 * g2p * eta**3 * (
-        2 * (3 * th2 - 1) * (aer2 + a_r + 1) * jnp.sin(f)
-        + 3 * (1 - th2) * ((-aer2 - a_r + 1) * s2wf + (aer2 + a_r + 1 / 3) * s2wf3)
+    e_dm = (
+        -0.25
+        * g2p
+        * eta**3
+        * (
+            2 * (3 * th2 - 1) * (aer2 + a_r + 1) * jnp.sin(f)
+            + 3 * (1 - th2) * ((-aer2 - a_r + 1) * s2wf + (aer2 + a_r + 1 / 3) * s2wf3)
+        )
     )
 
     # Rebuild e and M, i and raan from vector components, so that small e and small i

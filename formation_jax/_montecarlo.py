@@ -17,10 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
 from ._elements import _elements_to_plane, leader_elements
+from ._frames import check_leader
 from ._propagate import (
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,
@@ -29,7 +30,6 @@ from ._propagate import (
     check_times,
     propagate,
 )
-from ._frames import check_leader
 
 # Failure codes are bit flags: one sample may fail for several reasons.
 FAIL_INPUT = 1  # sampled initial state invalid: non-finite, not an elliptic orbit
@@ -101,8 +101,8 @@ class GaussianSampler(eqx.Module):
             leader = leader + self.leader_root @ jax.random.normal(k_leader, (6,), leader.dtype)
         if self.element_root is not None:
             d = self.element_root @ jax.random.normal(k_leader, (6,), leader.dtype)
-            a, e, inc, raan, argp, nu = (x + dx for x, dx in
-                                         zip(leader_elements(self.leader0, self.body), d))
+            nominal = leader_elements(self.leader0, self.body)
+            a, e, inc, raan, argp, nu = (x + dx for x, dx in zip(nominal, d, strict=True))
             # No validation here: an impossible draw (e >= 1, a <= 0) gives NaN or an
             # invalid leader, which monte_carlo reports as FAIL_INPUT.
             r, v_r, v_t = _elements_to_plane(a, e, nu, self.body.mu)
@@ -269,29 +269,35 @@ def _merge(state: _Running, rel, sep, ok):
 
 
 @eqx.filter_jit
-def _run_chunk(state, start, n_samples, key, sampler, leader0, rel0, ts, body, options,
-               chunk_size, mesh):
+def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options, chunk_size,
+               mesh):
+    """Per-sample outputs of one chunk, the sample axis sharded over `mesh`."""
     index = start + jnp.arange(chunk_size)
-    spec = P(mesh.axis_names[0])
-    index = jax.lax.with_sharding_constraint(index, NamedSharding(mesh, spec))
 
     def local(idx):
         return jax.vmap(_one_sample, in_axes=(0,) + (None,) * 7)(
             idx, key, sampler, leader0, rel0, ts, body, options
         )
 
-    # shard_map, not a plain sharded vmap: each device runs its own adaptive while loop
-    # and stops when its own samples are done, with no cross-device sync per step.
-    rel, sep, code, min_leader, min_follower = jax.shard_map(
-        local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False
-    )(index)
+    if mesh.devices.size > 1:
+        # The sample axis is split over the mesh and jit partitions the vmapped solve.
+        # (jax.shard_map, with one while loop per device, compiled slower and ran slower
+        # on CPU devices.) On one device the constraint is skipped: it only costs time.
+        index = jax.lax.with_sharding_constraint(
+            index, NamedSharding(mesh, P(mesh.axis_names[0]))
+        )
+    rel, sep, code, min_leader, min_follower = local(index)
     in_run = index < n_samples
     code = jnp.where(in_run, code, 0)
     ok = in_run & (code == 0)
-    state = _merge(state, rel, sep, ok)
-    replicated = NamedSharding(mesh, P())
-    small = jax.lax.with_sharding_constraint((code, min_leader, min_follower), replicated)
-    return state, small
+    small = (code, min_leader, min_follower)
+    if mesh.devices.size > 1:
+        small = jax.lax.with_sharding_constraint(small, NamedSharding(mesh, P()))
+    return rel, sep, ok, small
+
+
+# Compiled on its own: fused into the chunk above it costs far more compile time.
+_merge_jit = jax.jit(_merge)
 
 
 # ------------------------------------------------------------------------- result
@@ -343,7 +349,7 @@ class MonteCarloResult(eqx.Module):
     def failures(self) -> list[tuple[int, str]]:
         """`(sample index, reasons)` for every failed sample."""
         return [(int(i), failure_reasons(c)) for i, c in
-                zip(self.failed_indices, self.failure_codes)]
+                zip(self.failed_indices, self.failure_codes, strict=True)]
 
     def collision_probability(self, distance_km: float, *, with_leader: bool = True,
                               between_followers: bool = True) -> float:
@@ -439,9 +445,10 @@ def monte_carlo(
     surface at an output time is excluded from the statistics and reported by index in
     `failed_indices` / `failure_codes`; the others are kept.
 
-    **Scale-out.** The sample axis of every chunk lives on a 1-d `jax.sharding.Mesh` over
-    `devices`, and each device propagates its share with `jax.shard_map`; the
-    statistics are reduced across devices inside the same compiled chunk. The same call
+    **Scale-out.** The sample axis of every chunk is placed on a 1-d
+    `jax.sharding.Mesh` over `devices` (`NamedSharding(mesh, P("samples"))`) and jit
+    partitions the vmapped solve, so each device propagates its share; the statistics
+    are reduced across devices on device and come back replicated. The same call
     therefore runs on one CPU, on several CPU devices (set
     `XLA_FLAGS=--xla_force_host_platform_device_count=K` before importing jax), on GPUs,
     and on several hosts: call `jax.distributed.initialize()` in every process first and
@@ -483,7 +490,10 @@ def monte_carlo(
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
     n_samples = int(n_samples)
-    chunk = -(-min(int(chunk_size), n_samples) // n_dev) * n_dev
+    # A run smaller than a chunk is padded to the next power of two only, which bounds
+    # both the waste and the number of distinct compiled shapes.
+    chunk = min(int(chunk_size), 1 << (n_samples - 1).bit_length())
+    chunk = -(-chunk // n_dev) * n_dev
     n_chunks = -(-n_samples // chunk)
     T, N = ts.shape[0], rel0.shape[0]
 
@@ -499,10 +509,11 @@ def monte_carlo(
         starts = tqdm(starts, total=n_chunks, desc="Monte Carlo", unit="chunk")
     n_total = jnp.asarray(n_samples)
     for start in starts:
-        state, (c, ml, mf) = _run_chunk(
-            state, jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body,
-            options, chunk, mesh,
+        rel, sep, ok, (c, ml, mf) = _run_chunk(
+            jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body, options,
+            chunk, mesh,
         )
+        state = _merge_jit(state, rel, sep, ok)
         stop = min(start + chunk, n_samples)
         codes[start:stop] = np.asarray(c)[: stop - start]
         min_leader[start:stop] = np.asarray(ml)[: stop - start]

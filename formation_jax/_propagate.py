@@ -226,13 +226,13 @@ def propagate(
     leader0, rel, ts = (x.astype(dtype) for x in (leader0, rel, ts))
     solver = diffrax.Dopri8() if solver is None else solver
     if model == "linear":
-        from ._linear import _solve_stm  # _linear imports this module's checks
+        from ._linear import _apply_stm, _solve_stm  # _linear imports this module
 
         ts_out, leader, stm, num_steps, result = _solve_stm(
             leader0, ts, body, float(rtol), solver, max_steps, _adjoint(adjoint), throw,
             progress_meter or diffrax.NoProgressMeter(), dt0, bool(step_to_outputs),
         )
-        relative = jnp.einsum("tij,nj->tni", stm, rel)
+        relative = _apply_stm(stm, rel)
         if single:
             relative = relative[:, 0]
         return Trajectory(ts_out, leader, relative, num_steps, result)

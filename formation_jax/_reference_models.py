@@ -225,14 +225,27 @@ def schweighart_sedwick_stm(
 
 def schweighart_sedwick_solution(
     rel0: Float[ArrayLike, "6"], t: Float[ArrayLike, " T"], a: ArrayLike, inc: ArrayLike,
-    body: Body = EARTH,
+    body: Body = EARTH, u0: ArrayLike = 0.0,
 ) -> Float[Array, "T 6"]:
-    """Closed-form Schweighart-Sedwick relative state at times `t` (s, from the
-    reference's ascending node) of ONE follower starting at `rel0` (km, km/s), with the
-    cross-track terms of `schweighart_sedwick_params`. Returns `(T, 6)`; vmap over
-    followers."""
+    """Closed-form Schweighart-Sedwick relative state of ONE follower.
+
+    **Arguments:** `rel0`, LVLH state (km, km/s) at t = 0; `t`, times, s, `(T,)`; `a`
+    (km) and `inc` (rad), the circular reference orbit; `u0`, the reference's argument
+    of latitude at t = 0 (rad). SS's cross-track coefficients assume the reference at
+    its ascending node; for `u0 != 0` they are computed from the follower's
+    cross-track state carried back to the node along the unperturbed motion ((z, z'/k)
+    rotated by -u0), and the secular term's phase is carried forward by q u0 / k; the
+    solution itself starts exactly at `rel0`.
+
+    **Returns:** `(T, 6)`; vmap over followers.
+    """
     rel0, t = jnp.asarray(rel0), jnp.asarray(t)
-    p = schweighart_sedwick_params(a, inc, rel0, body)
+    _, _, _, k = schweighart_sedwick_constants(a, inc, body)
+    cu, su = jnp.cos(u0), jnp.sin(u0)
+    z_node = cu * rel0[2] - su * rel0[5] / k
+    dz_node = k * (su * rel0[2] + cu * rel0[5] / k)
+    p = schweighart_sedwick_params(a, inc, rel0.at[2].set(z_node).at[5].set(dz_node), body)
+    p = p._replace(psi=p.psi + p.q * u0 / k)
     x, y, dx, dy = _ss_in_plane(rel0, t, p.n, p.c)
     z0, dz0 = rel0[2], rel0[5]
     qt = p.q * t
