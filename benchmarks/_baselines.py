@@ -74,13 +74,17 @@ def leo_formation(
     u = np.random.default_rng([seed, 1]).normal(size=(n, 5))
     d = u / np.linalg.norm(u, axis=1, keepdims=True) * (s / a)[:, None]
     r_l, v_l = ref.kepler_to_eci(a, ecc, inc, raan, argp, nu)
+
+    def follower(dk):
+        return ref.kepler_to_eci(a, ecc + dk[0], inc + dk[1], raan + dk[2] / math.sin(inc),
+                                 argp + dk[3], nu + dk[4])
+
     r_f = np.empty((n, 3))
     v_f = np.empty((n, 3))
     for k in range(n):
-        r_f[k], v_f[k] = ref.kepler_to_eci(
-            a, ecc + d[k, 0], inc + d[k, 1], raan + d[k, 2] / math.sin(inc),
-            argp + d[k, 3], nu + d[k, 4],
-        )
+        # Offsets this small act linearly: one rescale puts the follower at exactly s_k.
+        dk = d[k] * s[k] / np.linalg.norm(follower(d[k])[0] - r_l)
+        r_f[k], v_f[k] = follower(dk)
     period = 2 * math.pi * math.sqrt(a**3 / MU)
     ts = np.linspace(0.0, orbits * period, int(round(orbits * outputs_per_orbit)) + 1)
     return Formation(r_l, v_l, r_f, v_f, ts, period)
@@ -132,7 +136,7 @@ def scipy_propagate(r0, v0, ts, rtol: float, atol: float):
     r0, v0 = np.atleast_2d(r0), np.atleast_2d(v0)
     out = np.empty((len(ts), len(r0), 6))
     steps = np.empty(len(r0))
-    for m, (r, v) in enumerate(zip(r0, v0)):
+    for m, (r, v) in enumerate(zip(r0, v0, strict=True)):
         sol = solve_ivp(_j2_rhs, (ts[0], ts[-1]), np.concatenate([r, v]), method="DOP853",
                         t_eval=ts, rtol=rtol, atol=atol)
         if not sol.success:

@@ -31,9 +31,9 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import _baselines as bl  # noqa: E402
 import numpy as np  # noqa: E402
 
-import _baselines as bl  # noqa: E402
 import formation_jax as fj  # noqa: E402
 
 
@@ -77,12 +77,13 @@ def main():
         rel0 = rel_for(n)
         row = {}
         first, wall, traj = timed(
-            lambda: fj.propagate(leader0, rel0, ts, model="linear").relative.block_until_ready(),
+            lambda rel0=rel0: fj.propagate(leader0, rel0, ts, model="linear")
+            .relative.block_until_ready(),
             args.repeats)
         row["linear"] = (first - wall, wall)
         if n <= args.max_nonlinear:
             first, wall, rel_nl = timed(
-                lambda: fj.propagate(leader0, rel0, ts).relative.block_until_ready(),
+                lambda rel0=rel0: fj.propagate(leader0, rel0, ts).relative.block_until_ready(),
                 1 if n > 1000 else args.repeats)
             row["nonlinear"] = (first - wall, wall)
             if n == 1000:
@@ -97,7 +98,7 @@ def main():
             if n <= form.n:
                 hb = bl.HeyokaBatch(args.heyoka_tol)
                 sub = form.take(np.arange(n))
-                _, wall, _ = timed(lambda: hb.formation(sub), args.repeats)
+                _, wall, _ = timed(lambda hb=hb, sub=sub: hb.formation(sub), args.repeats)
                 row["heyoka"] = (hb.compile_s, wall)
             else:
                 # Each satellite is integrated on its own, so the cost is linear in N:
@@ -115,8 +116,8 @@ def main():
         def f(x, w=9):
             return f"{x:{w}.4f}" if x is not None else " " * (w - 1) + "-"
 
-        def ratio(x):
-            return f"{x / lin:14.1f}" if (x is not None and lin is not None) else " " * 13 + "-"
+        def ratio(x, lin=lin):
+            return f"{x / lin:14.3g}" if (x is not None and lin is not None) else " " * 13 + "-"
 
         print(f"{n:9d} {f(lin)} {f(nl, 12)} {f(hy)} {ratio(nl)} {ratio(hy)}")
     lin_compile = [r["linear"][0] for r in rows.values() if "linear" in r]

@@ -25,14 +25,15 @@ import os
 import platform
 import statistics
 import time
+from functools import partial
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import _baselines as bl  # noqa: E402
 import numpy as np  # noqa: E402
 
-import _baselines as bl  # noqa: E402
 import formation_jax as fj  # noqa: E402
 
 TARGET_MM = 1.0
@@ -131,7 +132,8 @@ def main():
           f"{np.linalg.norm(full.r_f - full.r_l, axis=1).max():.2f} km")
 
     start = time.perf_counter()
-    truth = dict(zip(eval_all + cal, np.moveaxis(bl.truth(full.take(eval_all + cal)), 1, 0)))
+    truth = dict(zip(eval_all + cal, np.moveaxis(bl.truth(full.take(eval_all + cal)), 1, 0),
+                     strict=True))
     print(f"truth (DOP853 rtol 3e-14 on ECI offsets) for {len(truth)} followers: "
           f"{time.perf_counter() - start:.1f} s")
 
@@ -172,7 +174,7 @@ def main():
                              error_mm=error_mm(rel[:, ev], ev), **stats))
 
         hb = bl.HeyokaBatch(h_tol, args.heyoka_batch, args.heyoka_threads)
-        wall, cpu, (rel, steps) = timed(lambda: hb.formation(form), args.repeats)
+        wall, cpu, (rel, steps) = timed(partial(hb.formation, form), args.repeats)
         rows.append(dict(tool="heyoka", n=n, compile_s=hb.compile_s, run_s=wall, cpu_s=cpu,
                          steps=float(np.mean(steps)), error_mm=error_mm(rel[:, ev], ev),
                          tol=f"tol {h_tol:g}, order {hb.order}, batch {hb.batch_size}, "
@@ -184,7 +186,7 @@ def main():
             rest = [int(k) for k in np.linspace(0, n - 1, args.scipy_max) if k not in ev]
             sub = sorted(set(ev) | set(rest[: args.scipy_max - len(ev)]))
             note = f"extrapolated from {len(sub)} followers"
-        wall, cpu, (rel, steps) = timed(lambda: bl.scipy_formation(full.take(sub), s_tol),
+        wall, cpu, (rel, steps) = timed(partial(bl.scipy_formation, full.take(sub), s_tol),
                                         args.repeats if len(sub) <= 10 else 1)
         scale = (n + 1) / (len(sub) + 1)
         rows.append(dict(tool="scipy", n=n, compile_s=0.0, run_s=wall * scale,
@@ -215,17 +217,18 @@ def print_table(rows):
     print("error: max relative-position error vs the truth over the output times, on the "
           "evaluated followers < N.")
     print()
-    print(f"{'ratio of run times':<44} " + " ".join(f"{'N=' + str(n):>10}" for n in
-                                                     sorted({r['n'] for r in rows})))
     by = {(r["tool"], r["n"]): r for r in rows}
     ns = sorted({r["n"] for r in rows})
-    for fj_tool in ("formation_jax", "formation_jax matched"):
-        for other in ("heyoka", "scipy"):
-            if (fj_tool, ns[0]) not in by:
-                continue
-            cells = [by[(fj_tool, n)]["run_s"] / by[(other, n)]["run_s"] for n in ns]
-            print(f"{fj_tool + ' / ' + other:<44} " + " ".join(f"{c:>10.3g}" for c in cells))
-
+    for key, what in (("run_s", "wall"), ("cpu_s", "CPU")):
+        print(f"{'ratio of ' + what + ' run times':<44} "
+              + " ".join(f"{'N=' + str(n):>10}" for n in ns))
+        for fj_tool in ("formation_jax", "formation_jax matched"):
+            for other in ("heyoka", "scipy"):
+                if (fj_tool, ns[0]) not in by:
+                    continue
+                cells = [by[(fj_tool, n)][key] / by[(other, n)][key] for n in ns]
+                print(f"{'  ' + fj_tool + ' / ' + other:<44} "
+                      + " ".join(f"{c:>10.3g}" for c in cells))
 
 if __name__ == "__main__":
     main()

@@ -10,13 +10,13 @@ from jaxtyping import Array, ArrayLike, Float
 from ._body import EARTH, Body
 from ._elements import leader_elements
 from ._propagate import Trajectory, check_times, propagate
-from ._relative import lvlh_angular_velocity
 from ._reference_models import (
     hcw_stm,
     kepler_reference,
     schweighart_sedwick_solution,
     yamanaka_ankersen_stm,
 )
+from ._relative import lvlh_angular_velocity
 
 MODELS = ("linear", "hcw", "ss", "ya")
 """Model names understood by `fidelity_study`: the library's linearized J2 model, and

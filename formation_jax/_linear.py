@@ -67,7 +67,9 @@ def system_matrix(leader: Float[ArrayLike, "6"], body: Body = EARTH) -> Float[Ar
     return jnp.concatenate([top, jnp.concatenate([a2, a1], axis=1)], axis=0)
 
 
-def linear_field(t, rel: Float[Array, "6"], args: tuple[Float[Array, "6"], Body]) -> Float[Array, "6"]:
+def linear_field(
+    t, rel: Float[Array, "6"], args: tuple[Float[Array, "6"], Body]
+) -> Float[Array, "6"]:
     """diffrax vector field of one follower in the linear model about a FROZEN leader
     state; `args = (leader, body)`. The linear counterpart of `follower_field`."""
     del t
@@ -126,8 +128,11 @@ class _STMNorm(eqx.Module):
     measured as that of Phi applied to a separation of unit size in each component, with
     velocities in units of n km/s (n the mean motion): E = D^-1 err(Phi) D with
     D = diag(1, 1, 1, n, n, n), then the RMS over each column and the worst column. So
-    `rtol` bounds every follower's per-step error relative to its own separation, as
-    in the nonlinear model, and since the model is linear no separation scale enters.
+    `rtol` bounds every follower's per-step error relative to the size of its own initial
+    state, as in the nonlinear model, and since the model is linear no separation scale
+    enters. The step is sized for the worst column, i.e. the worst possible follower
+    (one that drifts included), so this solve can take more steps than a nonlinear solve
+    of a bounded formation (about twice as many at e = 0.3 in notebook 02).
     """
 
     leader_scale: Array

@@ -4,6 +4,17 @@ starting points: Hill-Clohessy-Wiltshire, Schweighart-Sedwick and Yamanaka-Anker
 Every model works in the library's LVLH relative state (x, y, z, x', y', z'): x radial,
 y along-track, z cross-track, km and km/s, velocities seen in the rotating frame.
 Kernels act on ONE state; batch with vmap (the STM functions broadcast over times).
+Everything is differentiable; the body constants are pytree leaves.
+
+- HCW: system matrix, vector field, closed-form STM.
+- Schweighart-Sedwick (2002): constants; in-plane closed form (and STM, with a plain
+  harmonic cross-track block); the cross-track analytic solution of SS with its
+  differential-regression terms (frequency q, secular rate l, phase), which depend on the
+  follower's own z0, z'0, so that part has a vector field and a closed form but no STM.
+- Yamanaka-Ankersen (2002): closed-form STM of the Tschauner-Hempel equations (their
+  fundamental matrix, inverted numerically at the initial true anomaly), and the
+  equivalent vector field in time.
+Gim-Alfriend is not implemented.
 """
 
 from typing import NamedTuple
@@ -92,9 +103,9 @@ def hcw_stm(t: ArrayLike, n: ArrayLike) -> Float[Array, "*T 6 6"]:
 class SchweighartSedwickParams(NamedTuple):
     """Coefficients of the Schweighart-Sedwick model for one follower.
 
-    `n`, `c`, `k`: see `schweighart_sedwick_constants`. `q` (rad/s), `l` (km/s) and
-    `psi` (rad): frequency, secular amplitude rate and phase of the cross-track
-    solution z(t) = z0 cos qt + (z'0 - l sin psi) / q sin qt + l t sin(qt + psi),
+    `n`, `c`, `k`: see `schweighart_sedwick_constants`. `q` (rad/s), `secular` (SS's
+    l, km/s) and `psi` (rad): frequency, secular amplitude rate and phase of the
+    cross-track solution z(t) = z0 cos qt + (z'0 - l sin psi) / q sin qt + l t sin(qt + psi),
     which depend on the follower's initial cross-track state (differential inclination
     and node).
     """
@@ -103,7 +114,7 @@ class SchweighartSedwickParams(NamedTuple):
     c: Array
     k: Array
     q: Array
-    l: Array
+    secular: Array
     psi: Array
 
 
@@ -146,8 +157,8 @@ def schweighart_sedwick_params(
     dphi = jnp.sin(i1) * sd / jnp.sqrt(r2_safe)
     d_rate = node_rate_1 - node_rate_2
     q = n * c - node_rate_1 * jnp.cos(i1) - jnp.where(coplanar, 0.0, dgamma * d_rate)
-    l = jnp.where(coplanar, 0.0, -a * dphi * d_rate)
-    return SchweighartSedwickParams(n, c, k, q, l, -gamma0)
+    secular = jnp.where(coplanar, 0.0, -a * dphi * d_rate)
+    return SchweighartSedwickParams(n, c, k, q, secular, -gamma0)
 
 
 def schweighart_sedwick_matrix(params: SchweighartSedwickParams) -> Float[Array, "6 6"]:
@@ -171,7 +182,7 @@ def schweighart_sedwick_field(
     cross-track forcing 2 l q cos(q t + psi); `t` is measured from the reference's
     ascending node; `args` from `schweighart_sedwick_params`."""
     p = args
-    forcing = 2 * p.l * p.q * jnp.cos(p.q * t + p.psi)
+    forcing = 2 * p.secular * p.q * jnp.cos(p.q * t + p.psi)
     return schweighart_sedwick_matrix(p) @ rel + jnp.zeros(6).at[5].set(1.0) * forcing
 
 
@@ -249,10 +260,11 @@ def schweighart_sedwick_solution(
     x, y, dx, dy = _ss_in_plane(rel0, t, p.n, p.c)
     z0, dz0 = rel0[2], rel0[5]
     qt = p.q * t
-    b = (dz0 - p.l * jnp.sin(p.psi)) / p.q
-    z = z0 * jnp.cos(qt) + b * jnp.sin(qt) + p.l * t * jnp.sin(qt + p.psi)
+    ell = p.secular
+    b = (dz0 - ell * jnp.sin(p.psi)) / p.q
+    z = z0 * jnp.cos(qt) + b * jnp.sin(qt) + ell * t * jnp.sin(qt + p.psi)
     dz = (-z0 * p.q * jnp.sin(qt) + b * p.q * jnp.cos(qt)
-          + p.l * jnp.sin(qt + p.psi) + p.l * p.q * t * jnp.cos(qt + p.psi))
+          + ell * jnp.sin(qt + p.psi) + ell * p.q * t * jnp.cos(qt + p.psi))
     return jnp.stack([x, y, z, dx, dy, dz], axis=-1)
 
 
@@ -288,8 +300,12 @@ def _true_anomaly(ref: KeplerReference, t):
     # Solve Kepler's equation for the eccentric anomaly relative to M, which keeps the
     # revolution count: E = M + d with d periodic.
     big_e = m + e * jnp.sin(m) / (1 - e * jnp.cos(m) + 1e-300)
-    for _ in range(30):  # Newton; fixed count keeps it differentiable and jit-friendly
-        big_e = big_e - (big_e - e * jnp.sin(big_e) - m) / (1 - e * jnp.cos(big_e))
+    def newton(_, big_e):
+        return big_e - (big_e - e * jnp.sin(big_e) - m) / (1 - e * jnp.cos(big_e))
+
+    # A fixed count (converged to double precision well before 20 for e < 0.99) keeps it
+    # differentiable in both modes.
+    big_e = jax.lax.fori_loop(0, 20, newton, big_e)
     # nu - E is periodic; add it to E to keep the revolutions.
     nu_minus_e = 2 * jnp.arctan2(
         (jnp.sqrt(1 + e) - jnp.sqrt(1 - e)) * jnp.sin(big_e / 2) * jnp.cos(big_e / 2),
@@ -323,7 +339,8 @@ def _to_tilde(nu, e, k2):
     rho = 1 + e * jnp.cos(nu)
     drho = -e * jnp.sin(nu)
     eye = jnp.eye(3, dtype=jnp.result_type(nu))
-    top = jnp.concatenate([rho[..., None, None] * eye, jnp.zeros_like(eye) + 0 * rho[..., None, None]], -1)
+    zero = jnp.zeros_like(rho)[..., None, None] * eye
+    top = jnp.concatenate([rho[..., None, None] * eye, zero], -1)
     bottom = jnp.concatenate(
         [drho[..., None, None] * eye, (1 / (k2 * rho))[..., None, None] * eye], -1
     )

@@ -3,8 +3,7 @@
 Leader and followers are set up in ECI, propagated by plain scipy/heyoka code in
 reference.py, and differenced into the leader's LVLH frame there; the library only
 sees the initial states. Its relative positions must stay within 1 mm of the truth, at
-the default tolerances, at every output time (most of which fall between solver steps,
-so dense output is checked too).
+the default tolerances, at every output time.
 """
 
 import numpy as np
@@ -30,8 +29,8 @@ def _setup(a, e, inc, n_orbits, seps, seed, n_times, drifting=()):
         r_f = np.vstack([r_f, r_l + s * d / np.linalg.norm(d, axis=1, keepdims=True)])
         v_f = np.vstack([v_f, v_l + n * s * u / np.linalg.norm(u, axis=1, keepdims=True)])
     period = 2 * np.pi * np.sqrt(a**3 / ref.MU)
-    # The grid is not commensurate with the period or with the solver's steps: outputs
-    # fall at all anomalies and between steps.
+    # The grid is not commensurate with the period: outputs fall at all anomalies,
+    # perigee passes included.
     ts = np.linspace(0.0, n_orbits * period, n_times)
     return r_l, v_l, r_f, v_f, ts
 

@@ -143,7 +143,7 @@ def test_stm_composes(leo):
 def _leader_rhs_plain(s):
     """physics.md's J2 leader equations, written out."""
     r, vx, h, _, inc, th = s
-    si, ci, st, ct = np.sin(inc), np.cos(inc), np.sin(th), np.cos(th)
+    si, ci, st = np.sin(inc), np.cos(inc), np.sin(th)
     return np.array([
         vx,
         h**2 / r**3 - MU / r**2 - K_J2 / r**4 * (1 - 3 * si**2 * st**2),

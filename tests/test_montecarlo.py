@@ -18,7 +18,6 @@ from formation_jax._covariance import linear_covariance, predict_covariance
 from formation_jax._montecarlo import (
     FAIL_INPUT,
     FAIL_SURFACE,
-    GaussianSampler,
     gaussian_sampler,
     monte_carlo,
 )
@@ -97,25 +96,49 @@ def test_reproducible_with_key():
     assert not np.allclose(a.mean, c.mean, rtol=0, atol=1e-6)
 
 
-class _Antithetic(eqx.Module):
-    """Pairs of samples 2k, 2k + 1 with opposite deviations: their mean has no odd-order
-    terms, so it isolates the second-order shift of the mean."""
+class _Designed(eqx.Module):
+    """A test sampler. Sample `index` is Gaussian draw number `source[index]` about REL0
+    (leader fixed). With `antithetic`, samples 2k and 2k + 1 take opposite deviations, so
+    their mean has no odd-order terms and isolates the second-order shift of the mean.
+    Samples `nan_at`, `inside_at`, `dive_at` are broken: NaN, a follower inside the
+    Earth, a follower that falls below the surface during the run. (One class for all
+    tests, with array fields only, so that they share one compiled chunk.)"""
 
-    rel0: Array
     root: Array
     key: Array
+    source: Array
+    antithetic: Array
+    nan_at: Array
+    inside_at: Array
+    dive_at: Array
 
     def __call__(self, key, index):
         del key
-        sign = 1.0 - 2.0 * (index % 2)
-        noise = jax.random.normal(jax.random.fold_in(self.key, index // 2), self.rel0.shape)
-        return jnp.asarray(LEADER0), self.rel0 + sign * noise @ self.root.T
+        src = self.source[jnp.minimum(index, self.source.shape[0] - 1)]
+        draw = jnp.where(self.antithetic, src // 2, src)
+        sign = jnp.where(self.antithetic, 1.0 - 2.0 * (src % 2), 1.0)
+        noise = jax.random.normal(jax.random.fold_in(self.key, draw), REL0.shape)
+        rel = jnp.asarray(REL0) + sign * noise @ self.root.T
+        rel = jnp.where(index == self.nan_at, jnp.nan, rel)
+        rel = jnp.where(index == self.inside_at, rel.at[0, 0].set(-6900.0), rel)
+        # 400 km below the leader, co-moving with the frame: well below circular speed,
+        # so its perigee (~4800 km) is inside the Earth.
+        dive = jnp.array([-400.0, 0, 0, 0, 0, 0])
+        rel = jnp.where(index == self.dive_at, rel.at[1].set(dive), rel)
+        return jnp.asarray(LEADER0), rel
+
+
+def _designed(cov, source, antithetic=False, broken=(-1, -1, -1)):
+    padded = np.zeros(1024, int)  # one shape for every test
+    padded[: len(source)] = source
+    return _Designed(jnp.asarray(np.linalg.cholesky(cov)), jax.random.key(11),
+                     jnp.asarray(padded), jnp.asarray(antithetic),
+                     *(jnp.asarray(b) for b in broken))
 
 
 def test_second_order_mean_beats_linear_for_large_dispersions():
     cov = np.diag([2.0] * 3 + [2e-3] * 3) ** 2  # 2 km, 2 m/s
-    sampler = _Antithetic(jnp.asarray(REL0), jnp.asarray(np.linalg.cholesky(cov)),
-                          jax.random.key(11))
+    sampler = _designed(cov, np.arange(1024), antithetic=True)
     res = monte_carlo(LEADER0, REL0, TS, jax.random.key(0), 1024, sampler=sampler,
                       chunk_size=512, progress=False)
     second = predict_covariance(LEADER0, REL0, TS, rel_cov=cov, order=2)
@@ -127,38 +150,13 @@ def test_second_order_mean_beats_linear_for_large_dispersions():
     assert np.all(err_second < 0.2 * err_linear), (err_second, err_linear)
 
 
-class _Broken(eqx.Module):
-    """Draws sample `index` as the Gaussian draw number `source[index]`, and breaks the
-    samples listed: NaN, a follower inside the Earth, a follower that falls below the
-    surface during the run."""
-
-    inner: GaussianSampler
-    key: Array
-    source: Array
-    nan_at: Array  # arrays, not ints: ints would be static and recompile the chunk
-    inside_at: Array
-    dive_at: Array
-
-    def __call__(self, key, index):
-        del key
-        src = self.source[jnp.minimum(index, self.source.shape[0] - 1)]
-        leader, rel = self.inner(jax.random.fold_in(self.key, src), src)
-        rel = jnp.where(index == self.nan_at, jnp.nan, rel)
-        rel = jnp.where(index == self.inside_at, rel.at[0, 0].set(-6900.0), rel)
-        # 400 km below the leader, co-moving with the frame: well below circular speed,
-        # so its perigee (~4800 km) is inside the Earth.
-        rel = jnp.where(index == self.dive_at, rel.at[1].set(jnp.array(
-            [-400.0, 0, 0, 0, 0, 0])), rel)
-        return leader, rel
-
-
 def test_failed_samples_are_reported_and_excluded():
-    inner = gaussian_sampler(LEADER0, REL0, rel_cov=TINY_COV)
-    n = 64
-    broken = {3: FAIL_INPUT, 10: FAIL_INPUT, 20: FAIL_SURFACE}
-    kw = dict(chunk_size=64, progress=False)
-    a = monte_carlo(LEADER0, REL0, TS, jax.random.key(0), n, **kw, sampler=_Broken(
-        inner, jax.random.key(3), jnp.arange(n), *map(jnp.asarray, (3, 10, 20))))
+    # 512 samples: one chunk of the shape the other tests compiled.
+    n = 512
+    broken = {3: FAIL_INPUT, 10: FAIL_INPUT, 200: FAIL_SURFACE}
+    kw = dict(chunk_size=512, progress=False)
+    a = monte_carlo(LEADER0, REL0, TS, jax.random.key(0), n, **kw,
+                    sampler=_designed(TINY_COV, np.arange(n), broken=(3, 10, 200)))
     np.testing.assert_array_equal(a.failed_indices, sorted(broken))
     for i, code in zip(a.failed_indices, a.failure_codes, strict=True):
         assert code & broken[int(i)], (i, code)
@@ -170,8 +168,8 @@ def test_failed_samples_are_reported_and_excluded():
     keep = np.setdiff1d(np.arange(n), sorted(broken))
     src = np.zeros(n, int)
     src[: keep.size] = keep
-    b = monte_carlo(LEADER0, REL0, TS, jax.random.key(0), keep.size, **kw, sampler=_Broken(
-        inner, jax.random.key(3), jnp.asarray(src), *map(jnp.asarray, (-1, -1, -1))))
+    b = monte_carlo(LEADER0, REL0, TS, jax.random.key(0), keep.size, **kw,
+                    sampler=_designed(TINY_COV, src))
     assert b.n_failed == 0 and b.n_ok == a.n_ok
     np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(a.cov, b.cov, rtol=1e-9, atol=1e-20)

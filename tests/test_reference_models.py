@@ -64,7 +64,7 @@ def test_schweighart_sedwick_stm_is_matrix_exponential():
     a[5, 2] = -(k**2)
     ts = np.linspace(0, 3e4, 7)
     phi = rm.schweighart_sedwick_stm(ts, A_700, INC_45)
-    for t, p in zip(ts, phi):
+    for t, p in zip(ts, phi, strict=True):
         e = expm(a * t)
         np.testing.assert_allclose(p, e, rtol=0, atol=1e-10 * np.abs(e).max())
 
@@ -154,7 +154,9 @@ def _th_plain(mu, h):
     return rhs
 
 
-@pytest.mark.parametrize("a, e, nu0", [(12000.0, 0.4, 0.7), (25719.0, 0.74, 3.5), (7078.0, 0.0, 0.0)])
+@pytest.mark.parametrize(
+    "a, e, nu0", [(12000.0, 0.4, 0.7), (25719.0, 0.74, 3.5), (7078.0, 0.0, 0.0)]
+)
 def test_yamanaka_ankersen_stm_matches_integrated_tschauner_hempel(a, e, nu0):
     ref = rm.KeplerReference(jnp.asarray(a), jnp.asarray(e), jnp.asarray(nu0), jnp.asarray(MU))
     period = 2 * np.pi * np.sqrt(a**3 / MU)
@@ -221,7 +223,7 @@ def test_fidelity_study_bins_errors_by_orbit():
     assert set(study.models) == {"linear", "hcw", "ss", "ya"}
     nonlin = np.asarray(fj.propagate(leader0, rel0, ts).relative)
     orbit = np.minimum(np.floor(ts / period), 2).astype(int)
-    for name, res in study.models.items():
+    for res in study.models.values():
         err = np.linalg.norm(np.asarray(res.relative)[..., :3] - nonlin[..., :3], axis=-1)
         np.testing.assert_allclose(res.error, err, rtol=1e-9, atol=1e-12)
         assert res.max_per_orbit.shape == res.rms_per_orbit.shape == (3, 4)
