@@ -1,6 +1,18 @@
 """formation_jax: satellite formation flying under J2, in JAX."""
 
 from ._body import EARTH as EARTH, Body as Body
+from ._design import (
+    DesignResult as DesignResult,
+    GeometryError as GeometryError,
+    bounded_pco as bounded_pco,
+    design_bounded as design_bounded,
+)
+from ._drift import (
+    Drift as Drift,
+    FittedGeometry as FittedGeometry,
+    drift as drift,
+    trajectory_drift as trajectory_drift,
+)
 from ._dynamics import (
     FormationState as FormationState,
     LeaderTerms as LeaderTerms,
@@ -22,9 +34,33 @@ from ._frames import (
     leader_from_eci as leader_from_eci,
     lvlh_to_eci_matrix as lvlh_to_eci_matrix,
 )
+from ._geometry import (
+    RelativeOrbit as RelativeOrbit,
+    along_track as along_track,
+    evenly_phased_pco as evenly_phased_pco,
+    formation as formation,
+    gco as gco,
+    in_plane_ellipse as in_plane_ellipse,
+    pco as pco,
+)
+from ._initial_conditions import (
+    hcw_initial_conditions as hcw_initial_conditions,
+    initial_conditions as initial_conditions,
+    j2_invariant_conditions as j2_invariant_conditions,
+    j2_invariant_delta_a_circular as j2_invariant_delta_a_circular,
+    mean_element_initial_conditions as mean_element_initial_conditions,
+    ss_initial_conditions as ss_initial_conditions,
+)
 from ._invariants import (
     orbital_energy as orbital_energy,
     polar_angular_momentum as polar_angular_momentum,
+)
+from ._mean_elements import (
+    j2_secular_rates as j2_secular_rates,
+    mean_to_osculating as mean_to_osculating,
+    mean_to_true_anomaly as mean_to_true_anomaly,
+    osculating_to_mean as osculating_to_mean,
+    true_to_mean_anomaly as true_to_mean_anomaly,
 )
 from ._propagate import Trajectory as Trajectory, propagate as propagate
 from ._relative import (

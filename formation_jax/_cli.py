@@ -38,6 +38,38 @@ def _demo_formation(alt_km, inc_deg, radius_km, n_followers):
     return leader0, jnp.asarray(rel0), 2 * np.pi / n
 
 
+def _table(traj, fj, np):
+    """Rows of (min, max, final separation km, along/cross-track drift m/orbit, |dE/E|)."""
+    sep = np.asarray(traj.separation())
+    r_f, v_f = traj.follower_eci()
+    r_l, v_l = fj.eci_from_leader(traj.leader)
+    e_f = np.asarray(fj.orbital_energy(r_f, v_f))
+    e_l = np.asarray(fj.orbital_energy(r_l, v_l))
+    d = fj.trajectory_drift(traj)
+    rows = [
+        (sep[:, j].min(), sep[:, j].max(), sep[-1, j],
+         1e3 * float(d.along_track[j]), 1e3 * float(d.cross_track[j]),
+         np.abs(e_f[:, j] - e_f[0, j]).max() / abs(e_f[0, j]))
+        for j in range(sep.shape[1])
+    ]
+    return rows, np.abs(e_l - e_l[0]).max() / abs(e_l[0])
+
+
+def _print_table(title, rows, leader_drift):
+    print(f"\n{title}")
+    header = (
+        f"{'sat':>6} {'min sep km':>11} {'max sep km':>11} {'final sep km':>13} "
+        f"{'along m/orbit':>14} {'cross m/orbit':>14} {'max |dE/E|':>11}"
+    )
+    print(header)
+    print("-" * len(header))
+    print(f"{'leader':>6} {'':>11} {'':>11} {'':>13} {'':>14} {'':>14} {leader_drift:11.2e}")
+    for j, (lo, hi, last, along, cross, de) in enumerate(rows):
+        print(
+            f"{j:>6d} {lo:11.4f} {hi:11.4f} {last:13.4f} {along:14.4f} {cross:14.4f} {de:11.2e}"
+        )
+
+
 def demo(args) -> int:
     _enable_x64()
     if args.plot:
@@ -52,43 +84,44 @@ def demo(args) -> int:
     ts = jnp.linspace(0.0, args.orbits * period, 40 * args.orbits + 1)
     print(
         f"Leader: {args.alt:g} km altitude, i = {args.inc:g} deg, e = 0.001; "
-        f"{args.followers} followers on a {args.radius:g} km projected circular orbit "
-        f"(Hill/CW initial conditions); {args.orbits} orbits, nonlinear J2 model, float64."
+        f"{args.followers} followers evenly phased on a {args.radius:g} km projected circular "
+        f"orbit; {args.orbits} orbits, nonlinear J2 model, float64."
     )
     start = time.perf_counter()
     traj = fj.propagate(leader0, rel0, ts, progress_meter=diffrax.TqdmProgressMeter())
     traj.relative.block_until_ready()
     elapsed = time.perf_counter() - start
-
-    sep = np.asarray(traj.separation())
-    r_f, v_f = traj.follower_eci()
-    r_l, v_l = fj.eci_from_leader(traj.leader)
-    e_f = np.asarray(fj.orbital_energy(r_f, v_f))
-    e_l = np.asarray(fj.orbital_energy(r_l, v_l))
-    drift_f = np.abs(e_f - e_f[0]).max(axis=0) / np.abs(e_f[0])
-    drift_l = np.abs(e_l - e_l[0]).max() / abs(e_l[0])
-    rel = np.asarray(traj.relative)
-    along = (rel[-1, :, 1] - rel[0, :, 1]) * 1e3 / args.orbits
-
-    print(f"\nPropagated in {elapsed:.2f} s (including compilation), {int(traj.num_steps)} steps.")
-    header = (
-        f"{'sat':>6} {'min sep km':>11} {'max sep km':>11} {'final sep km':>13} "
-        f"{'y drift m/orbit':>16} {'max |dE/E|':>11}"
+    rows, leader_drift = _table(traj, fj, np)
+    _print_table(
+        f"Hill/CW initial conditions (y'0 = -2 n x0): propagated in {elapsed:.2f} s "
+        f"(including compilation), {int(traj.num_steps)} steps",
+        rows,
+        leader_drift,
     )
-    print(header)
-    print("-" * len(header))
-    print(f"{'leader':>6} {'':>11} {'':>11} {'':>13} {'':>16} {drift_l:11.2e}")
-    for j in range(rel.shape[1]):
-        print(
-            f"{j:>6d} {sep[:, j].min():11.4f} {sep[:, j].max():11.4f} {sep[-1, j]:13.4f} "
-            f"{along[j]:16.3f} {drift_f[j]:11.2e}"
-        )
+
+    start = time.perf_counter()
+    design = fj.design_bounded(
+        leader0,
+        fj.evenly_phased_pco(args.radius, args.followers),
+        n_orbits=min(args.orbits, 15),
+        progress=True,
+    )
+    design_time = time.perf_counter() - start
+    designed = fj.propagate(leader0, design.rel0, ts)
+    rows_d, leader_drift = _table(designed, fj, np)
+    _print_table(
+        f"Designed for no along-track drift (formation_jax.design_bounded, {design.guess} "
+        f"guess, {design.iterations} iterations, {design_time:.1f} s including compilation)",
+        rows_d,
+        leader_drift,
+    )
     print(
-        "\n'y drift' is the along-track change per orbit: Hill/CW initial conditions ignore J2, "
-        "so the formation drifts; `formation-jax design` finds conditions that do not."
+        "\nDrifts are fitted secular rates over the run (formation_jax.drift). The designed "
+        "followers keep the requested radius and phase; cross-track drift caused by the "
+        "inclination difference a PCO needs cannot be removed by initial conditions."
     )
     if args.plot:
-        _plot_relative(rel, args.plot)
+        _plot_relative(np.asarray(traj.relative), np.asarray(designed.relative), args.plot)
         print(f"Figure of the relative orbits written to {args.plot}")
     return 0
 
@@ -100,13 +133,22 @@ def _require_matplotlib():
         sys.exit("--plot needs matplotlib: pip install 'formation-jax[plot]'")
 
 
-def _plot_relative(rel, path):
+def _plot_relative(rel, rel_designed, path):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2))
+    fig, axes_all = plt.subplots(2, 3, figsize=(13, 8.4))
+    for axes, rel, label in ((axes_all[0], rel, "Hill/CW"), (axes_all[1], rel_designed, "designed")):
+        _plot_row(axes, rel, label)
+    fig.suptitle("Relative orbits in the leader's LVLH frame (nonlinear J2)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_row(axes, rel, label):
     pairs = [(1, 0, "y along-track (km)", "x radial (km)"),
              (1, 2, "y along-track (km)", "z cross-track (km)"),
              (0, 2, "x radial (km)", "z cross-track (km)")]
@@ -119,11 +161,8 @@ def _plot_relative(rel, path):
         ax.set_ylabel(yl)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
+        ax.set_title(label, fontsize=9)
     axes[0].legend(fontsize=7)
-    fig.suptitle("Relative orbits in the leader's LVLH frame (nonlinear J2)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def main(argv=None) -> int:
