@@ -140,8 +140,9 @@ def _plot_relative(rel, rel_designed, path):
     import matplotlib.pyplot as plt
 
     fig, axes_all = plt.subplots(2, 3, figsize=(13, 8.4))
-    for axes, rel, label in ((axes_all[0], rel, "Hill/CW"), (axes_all[1], rel_designed, "designed")):
-        _plot_row(axes, rel, label)
+    rows = ((rel, "Hill/CW initial conditions"), (rel_designed, "designed"))
+    for axes, (states, label) in zip(axes_all, rows, strict=True):
+        _plot_row(axes, states, label)
     fig.suptitle("Relative orbits in the leader's LVLH frame (nonlinear J2)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

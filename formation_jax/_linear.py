@@ -53,7 +53,7 @@ def system_matrix(leader: Float[ArrayLike, "6"], body: Body = EARTH) -> Float[Ar
         ]),
         jnp.stack([
             -5 * w_x * w_z,
-            (a_x + k * s2i * ct * inv_r5),
+            -(a_x + k * s2i * ct * inv_r5),
             -(eta2 - w_x**2 + 2 * k * ci**2 * inv_r5),
         ]),
     ])
