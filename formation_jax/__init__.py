@@ -34,6 +34,12 @@ from ._frames import (
     leader_from_eci as leader_from_eci,
     lvlh_to_eci_matrix as lvlh_to_eci_matrix,
 )
+from ._fidelity import (
+    FidelityStudy as FidelityStudy,
+    ModelFidelity as ModelFidelity,
+    fidelity_study as fidelity_study,
+    predict_relative as predict_relative,
+)
 from ._geometry import (
     RelativeOrbit as RelativeOrbit,
     along_track as along_track,
@@ -55,6 +61,12 @@ from ._invariants import (
     orbital_energy as orbital_energy,
     polar_angular_momentum as polar_angular_momentum,
 )
+from ._linear import (
+    LinearSTM as LinearSTM,
+    linear_field as linear_field,
+    linear_stm as linear_stm,
+    system_matrix as system_matrix,
+)
 from ._mean_elements import (
     j2_secular_rates as j2_secular_rates,
     mean_to_osculating as mean_to_osculating,
@@ -63,6 +75,22 @@ from ._mean_elements import (
     true_to_mean_anomaly as true_to_mean_anomaly,
 )
 from ._propagate import Trajectory as Trajectory, propagate as propagate
+from ._reference_models import (
+    KeplerReference as KeplerReference,
+    SchweighartSedwickParams as SchweighartSedwickParams,
+    hcw_field as hcw_field,
+    hcw_matrix as hcw_matrix,
+    hcw_stm as hcw_stm,
+    kepler_reference as kepler_reference,
+    schweighart_sedwick_constants as schweighart_sedwick_constants,
+    schweighart_sedwick_field as schweighart_sedwick_field,
+    schweighart_sedwick_matrix as schweighart_sedwick_matrix,
+    schweighart_sedwick_params as schweighart_sedwick_params,
+    schweighart_sedwick_solution as schweighart_sedwick_solution,
+    schweighart_sedwick_stm as schweighart_sedwick_stm,
+    tschauner_hempel_field as tschauner_hempel_field,
+    yamanaka_ankersen_stm as yamanaka_ankersen_stm,
+)
 from ._relative import (
     eci_from_relative as eci_from_relative,
     lvlh_angular_velocity as lvlh_angular_velocity,

@@ -50,7 +50,7 @@ class FidelityStudy(NamedTuple):
     models: dict
 
 
-def predict(
+def predict_relative(
     model: str,
     leader0: Float[ArrayLike, "6"],
     rel0: Float[ArrayLike, "*N 6"],
@@ -124,7 +124,7 @@ def fidelity_study(
     orbit = np.minimum(np.floor(elapsed).astype(int), orbits - 1)
     out = {}
     for name in models:
-        rel = predict(name, leader0, rel0, ts, body, **propagate_kwargs)
+        rel = predict_relative(name, leader0, rel0, ts, body, **propagate_kwargs)
         err = jnp.linalg.norm(rel[..., :3] - reference.relative[..., :3], axis=-1)
         seg = jnp.asarray(orbit)
         mx = jax.ops.segment_max(err, seg, num_segments=orbits)
