@@ -1,101 +1,77 @@
 """formation_jax: satellite formation flying under J2, in JAX."""
 
-from ._body import EARTH as EARTH, Body as Body
-from ._design import (
-    DesignResult as DesignResult,
-    GeometryError as GeometryError,
-    bounded_pco as bounded_pco,
-    design_bounded as design_bounded,
-)
-from ._drift import (
-    Drift as Drift,
-    FittedGeometry as FittedGeometry,
-    drift as drift,
-    trajectory_drift as trajectory_drift,
-)
-from ._dynamics import (
-    FormationState as FormationState,
-    LeaderTerms as LeaderTerms,
-    follower_derivative as follower_derivative,
-    follower_field as follower_field,
-    formation_field as formation_field,
-    leader_derivative as leader_derivative,
-    leader_field as leader_field,
-    leader_terms as leader_terms,
-)
-from ._elements import (
-    eci_to_elements as eci_to_elements,
-    elements_to_eci as elements_to_eci,
-    leader_elements as leader_elements,
-    leader_from_elements as leader_from_elements,
-)
-from ._frames import (
-    eci_from_leader as eci_from_leader,
-    leader_from_eci as leader_from_eci,
-    lvlh_to_eci_matrix as lvlh_to_eci_matrix,
-)
-from ._fidelity import (
-    FidelityStudy as FidelityStudy,
-    ModelFidelity as ModelFidelity,
-    fidelity_study as fidelity_study,
-    predict_relative as predict_relative,
-)
-from ._geometry import (
-    RelativeOrbit as RelativeOrbit,
-    along_track as along_track,
-    evenly_phased_pco as evenly_phased_pco,
-    formation as formation,
-    gco as gco,
-    in_plane_ellipse as in_plane_ellipse,
-    pco as pco,
-)
-from ._initial_conditions import (
-    hcw_initial_conditions as hcw_initial_conditions,
-    initial_conditions as initial_conditions,
-    j2_invariant_conditions as j2_invariant_conditions,
-    j2_invariant_delta_a_circular as j2_invariant_delta_a_circular,
-    mean_element_initial_conditions as mean_element_initial_conditions,
-    ss_initial_conditions as ss_initial_conditions,
-)
-from ._invariants import (
-    orbital_energy as orbital_energy,
-    polar_angular_momentum as polar_angular_momentum,
-)
-from ._linear import (
-    LinearSTM as LinearSTM,
-    linear_field as linear_field,
-    linear_stm as linear_stm,
-    system_matrix as system_matrix,
-)
-from ._mean_elements import (
-    j2_secular_rates as j2_secular_rates,
-    mean_to_osculating as mean_to_osculating,
-    mean_to_true_anomaly as mean_to_true_anomaly,
-    osculating_to_mean as osculating_to_mean,
-    true_to_mean_anomaly as true_to_mean_anomaly,
-)
-from ._propagate import Trajectory as Trajectory, propagate as propagate
-from ._reference_models import (
-    KeplerReference as KeplerReference,
-    SchweighartSedwickParams as SchweighartSedwickParams,
-    hcw_field as hcw_field,
-    hcw_matrix as hcw_matrix,
-    hcw_stm as hcw_stm,
-    kepler_reference as kepler_reference,
-    schweighart_sedwick_constants as schweighart_sedwick_constants,
-    schweighart_sedwick_field as schweighart_sedwick_field,
-    schweighart_sedwick_matrix as schweighart_sedwick_matrix,
-    schweighart_sedwick_params as schweighart_sedwick_params,
-    schweighart_sedwick_solution as schweighart_sedwick_solution,
-    schweighart_sedwick_stm as schweighart_sedwick_stm,
-    tschauner_hempel_field as tschauner_hempel_field,
-    yamanaka_ankersen_stm as yamanaka_ankersen_stm,
-)
-from ._relative import (
-    eci_from_relative as eci_from_relative,
-    lvlh_angular_velocity as lvlh_angular_velocity,
-    relative_from_eci as relative_from_eci,
-)
+from ._body import EARTH as EARTH
+from ._body import Body as Body
+from ._design import DesignResult as DesignResult
+from ._design import GeometryError as GeometryError
+from ._design import bounded_pco as bounded_pco
+from ._design import design_bounded as design_bounded
+from ._drift import Drift as Drift
+from ._drift import FittedGeometry as FittedGeometry
+from ._drift import drift as drift
+from ._drift import trajectory_drift as trajectory_drift
+from ._dynamics import FormationState as FormationState
+from ._dynamics import LeaderTerms as LeaderTerms
+from ._dynamics import follower_derivative as follower_derivative
+from ._dynamics import follower_field as follower_field
+from ._dynamics import formation_field as formation_field
+from ._dynamics import leader_derivative as leader_derivative
+from ._dynamics import leader_field as leader_field
+from ._dynamics import leader_terms as leader_terms
+from ._elements import eci_to_elements as eci_to_elements
+from ._elements import elements_to_eci as elements_to_eci
+from ._elements import leader_elements as leader_elements
+from ._elements import leader_from_elements as leader_from_elements
+from ._fidelity import FidelityStudy as FidelityStudy
+from ._fidelity import ModelFidelity as ModelFidelity
+from ._fidelity import fidelity_study as fidelity_study
+from ._fidelity import predict_relative as predict_relative
+from ._frames import eci_from_leader as eci_from_leader
+from ._frames import leader_from_eci as leader_from_eci
+from ._frames import lvlh_to_eci_matrix as lvlh_to_eci_matrix
+from ._geometry import RelativeOrbit as RelativeOrbit
+from ._geometry import along_track as along_track
+from ._geometry import evenly_phased_pco as evenly_phased_pco
+from ._geometry import formation as formation
+from ._geometry import gco as gco
+from ._geometry import in_plane_ellipse as in_plane_ellipse
+from ._geometry import pco as pco
+from ._initial_conditions import hcw_initial_conditions as hcw_initial_conditions
+from ._initial_conditions import initial_conditions as initial_conditions
+from ._initial_conditions import j2_invariant_conditions as j2_invariant_conditions
+from ._initial_conditions import j2_invariant_delta_a_circular as j2_invariant_delta_a_circular
+from ._initial_conditions import mean_element_initial_conditions as mean_element_initial_conditions
+from ._initial_conditions import ss_initial_conditions as ss_initial_conditions
+from ._invariants import orbital_energy as orbital_energy
+from ._invariants import polar_angular_momentum as polar_angular_momentum
+from ._linear import LinearSTM as LinearSTM
+from ._linear import linear_field as linear_field
+from ._linear import linear_stm as linear_stm
+from ._linear import system_matrix as system_matrix
+from ._mean_elements import j2_secular_rates as j2_secular_rates
+from ._mean_elements import mean_to_osculating as mean_to_osculating
+from ._mean_elements import mean_to_true_anomaly as mean_to_true_anomaly
+from ._mean_elements import osculating_to_mean as osculating_to_mean
+from ._mean_elements import true_to_mean_anomaly as true_to_mean_anomaly
+from ._propagate import Trajectory as Trajectory
+from ._propagate import propagate as propagate
+from ._reference_models import KeplerReference as KeplerReference
+from ._reference_models import SchweighartSedwickParams as SchweighartSedwickParams
+from ._reference_models import hcw_field as hcw_field
+from ._reference_models import hcw_matrix as hcw_matrix
+from ._reference_models import hcw_stm as hcw_stm
+from ._reference_models import kepler_reference as kepler_reference
+from ._reference_models import schweighart_sedwick_constants as schweighart_sedwick_constants
+from ._reference_models import schweighart_sedwick_field as schweighart_sedwick_field
+from ._reference_models import schweighart_sedwick_matrix as schweighart_sedwick_matrix
+from ._reference_models import schweighart_sedwick_params as schweighart_sedwick_params
+from ._reference_models import schweighart_sedwick_solution as schweighart_sedwick_solution
+from ._reference_models import schweighart_sedwick_stm as schweighart_sedwick_stm
+from ._reference_models import tschauner_hempel_field as tschauner_hempel_field
+from ._reference_models import yamanaka_ankersen_stm as yamanaka_ankersen_stm
+from ._relative import eci_from_relative as eci_from_relative
+from ._relative import lvlh_angular_velocity as lvlh_angular_velocity
+from ._relative import relative_from_eci as relative_from_eci
 from ._validate import LowPrecisionWarning as LowPrecisionWarning
 
 __version__ = "0.1.0"
