@@ -2,6 +2,10 @@
 
 from ._body import EARTH as EARTH
 from ._body import Body as Body
+from ._covariance import CovariancePrediction as CovariancePrediction
+from ._covariance import linear_covariance as linear_covariance
+from ._covariance import predict_covariance as predict_covariance
+from ._covariance import second_order_moments as second_order_moments
 from ._design import DesignResult as DesignResult
 from ._design import GeometryError as GeometryError
 from ._design import bounded_pco as bounded_pco
@@ -53,6 +57,15 @@ from ._mean_elements import mean_to_osculating as mean_to_osculating
 from ._mean_elements import mean_to_true_anomaly as mean_to_true_anomaly
 from ._mean_elements import osculating_to_mean as osculating_to_mean
 from ._mean_elements import true_to_mean_anomaly as true_to_mean_anomaly
+from ._montecarlo import FAIL_INPUT as FAIL_INPUT
+from ._montecarlo import FAIL_NONFINITE as FAIL_NONFINITE
+from ._montecarlo import FAIL_SOLVER as FAIL_SOLVER
+from ._montecarlo import FAIL_SURFACE as FAIL_SURFACE
+from ._montecarlo import GaussianSampler as GaussianSampler
+from ._montecarlo import MonteCarloResult as MonteCarloResult
+from ._montecarlo import failure_reasons as failure_reasons
+from ._montecarlo import gaussian_sampler as gaussian_sampler
+from ._montecarlo import monte_carlo as monte_carlo
 from ._propagate import Trajectory as Trajectory
 from ._propagate import propagate as propagate
 from ._reference_models import KeplerReference as KeplerReference
@@ -72,6 +85,12 @@ from ._reference_models import yamanaka_ankersen_stm as yamanaka_ankersen_stm
 from ._relative import eci_from_relative as eci_from_relative
 from ._relative import lvlh_angular_velocity as lvlh_angular_velocity
 from ._relative import relative_from_eci as relative_from_eci
+from ._sensitivity import StateTransition as StateTransition
+from ._sensitivity import StateTransitionTensors as StateTransitionTensors
+from ._sensitivity import body_sensitivity as body_sensitivity
+from ._sensitivity import state_transition_tensors as state_transition_tensors
+from ._sensitivity import stm as stm
+from ._sensitivity import trajectory_value_and_grad as trajectory_value_and_grad
 from ._validate import LowPrecisionWarning as LowPrecisionWarning
 
 __version__ = "0.1.0"
