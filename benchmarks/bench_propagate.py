@@ -105,7 +105,9 @@ def main():
     p.add_argument("--scipy-max", type=int, default=100,
                    help="above this N, scipy is timed on this many followers and "
                         "extrapolated linearly")
-    p.add_argument("--heyoka-threads", type=int, default=1)
+    p.add_argument("--heyoka-threads", type=int, nargs="+", default=None,
+                   help="thread counts to run heyoka with (default: 1 and all cores); "
+                        "each thread owns an integrator and takes every k-th batch")
     p.add_argument("--heyoka-batch", type=int, default=None,
                    help="SIMD batch size (default: heyoka.recommended_simd_size())")
     p.add_argument("--no-matched", action="store_true",
@@ -113,6 +115,7 @@ def main():
     p.add_argument("--json", help="write the rows to this file")
     args = p.parse_args()
     ns = args.n or ([1, 100] if args.quick else [1, 100, 10_000])
+    threads = args.heyoka_threads or sorted({1, os.cpu_count() or 1})
 
     import heyoka
     import scipy
@@ -173,12 +176,13 @@ def main():
             rows.append(dict(tool="formation_jax matched", tol=f"rtol {f_tol:g}", n=n,
                              error_mm=error_mm(rel[:, ev], ev), **stats))
 
-        hb = bl.HeyokaBatch(h_tol, args.heyoka_batch, args.heyoka_threads)
-        wall, cpu, (rel, steps) = timed(partial(hb.formation, form), args.repeats)
-        rows.append(dict(tool="heyoka", n=n, compile_s=hb.compile_s, run_s=wall, cpu_s=cpu,
-                         steps=float(np.mean(steps)), error_mm=error_mm(rel[:, ev], ev),
-                         tol=f"tol {h_tol:g}, order {hb.order}, batch {hb.batch_size}, "
-                             f"{args.heyoka_threads} thread(s)"))
+        for th in threads:
+            hb = bl.HeyokaBatch(h_tol, args.heyoka_batch, th)
+            wall, cpu, (rel, steps) = timed(partial(hb.formation, form), args.repeats)
+            rows.append(dict(tool=f"heyoka {th} thread" + "s" * (th > 1), n=n,
+                             compile_s=hb.compile_s, run_s=wall, cpu_s=cpu,
+                             steps=float(np.mean(steps)), error_mm=error_mm(rel[:, ev], ev),
+                             tol=f"tol {h_tol:g}, order {hb.order}, batch {hb.batch_size}"))
 
         if n <= args.scipy_max:
             sub, note = list(range(n)), ""
@@ -203,11 +207,11 @@ def main():
 
 def print_table(rows):
     print()
-    print(f"{'tool':<22} {'N':>6} {'compile s':>9} {'run s':>9} {'cpu s':>9} {'steps':>7} "
+    print(f"{'tool':<21} {'N':>6} {'compile s':>9} {'run s':>9} {'cpu s':>9} {'steps':>7} "
           f"{'error mm':>9}  tolerance")
     for r in rows:
         star = "*" if r.get("note") else " "
-        print(f"{r['tool']:<22} {r['n']:>6} {r['compile_s']:>9.2f} {r['run_s']:>9.4f}{star}"
+        print(f"{r['tool']:<21} {r['n']:>6} {r['compile_s']:>9.2f} {r['run_s']:>9.4f}{star}"
               f"{r['cpu_s']:>9.4f} {r['steps']:>7.0f} {r['error_mm']:>9.4f}  {r['tol']}")
     for r in rows:
         if r.get("note"):
@@ -219,11 +223,12 @@ def print_table(rows):
     print()
     by = {(r["tool"], r["n"]): r for r in rows}
     ns = sorted({r["n"] for r in rows})
+    others = [t for t in dict.fromkeys(r["tool"] for r in rows) if "formation_jax" not in t]
     for key, what in (("run_s", "wall"), ("cpu_s", "CPU")):
         print(f"{'ratio of ' + what + ' run times':<44} "
               + " ".join(f"{'N=' + str(n):>10}" for n in ns))
         for fj_tool in ("formation_jax", "formation_jax matched"):
-            for other in ("heyoka", "scipy"):
+            for other in others:
                 if (fj_tool, ns[0]) not in by:
                     continue
                 cells = [by[(fj_tool, n)][key] / by[(other, n)][key] for n in ns]

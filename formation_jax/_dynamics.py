@@ -81,9 +81,22 @@ def leader_field(t, leader: Float[Array, "6"], args: Body) -> Float[Array, "6"]:
     return leader_derivative(leader, args)
 
 
-def _inv_pow_diff(r, d, n):
-    """1/r_j^n - 1/r^n without cancellation, where r_j^2 = r^2 + d."""
-    return jnp.expm1(-0.5 * n * jnp.log1p(d / r**2)) / r**n
+def _inv_pow_diffs(r, d):
+    """1/r_j^n - 1/r^n for n = 3, 5, 7 without cancellation, where r_j^2 = r^2 + d.
+
+    With r_j - r = d / (r_j + r) and r_j^n - r^n = (r_j - r) S_n, S_n = sum_k r_j^k
+    r^(n-1-k) (all terms positive), only one square root is needed: transcendental
+    functions dominate the cost of a follower evaluation.
+    """
+    r_j = jnp.sqrt(r**2 + d)
+    dr = d / (r_j + r)
+    s3 = r_j**2 + r_j * r + r**2
+    s5 = r_j**2 * s3 + r**3 * (r + r_j)  # S_{n+2} = r_j^2 S_n + r^n (r + r_j)
+    s7 = r_j**2 * s5 + r**5 * (r + r_j)
+    inv_rj = 1 / (r_j * r)
+    inv3 = inv_rj**3
+    inv5 = inv3 * inv_rj**2
+    return -dr * s3 * inv3, -dr * s5 * inv5, -dr * s7 * inv5 * inv_rj**2
 
 
 def follower_derivative(
@@ -102,7 +115,7 @@ def follower_derivative(
     z_leader = r * si * st
     dz_eci = x * si * st + y * si * ct + z * ci
     inv_r3, inv_r5, inv_r7 = r**-3, r**-5, r**-7
-    g3, g5, g7 = (_inv_pow_diff(r, d, n) for n in (3, 5, 7))
+    g3, g5, g7 = _inv_pow_diffs(r, d)
     eta2 = mu * inv_r3 + k * inv_r5 - 5 * k * z_leader**2 * inv_r7
     # eta_j^2 - eta^2 and zeta_j - zeta, expanded around the leader.
     d_z2 = dz_eci * (2 * z_leader + dz_eci)  # r_jZ^2 - Z^2
@@ -135,14 +148,17 @@ def follower_field(
     return follower_derivative(rel, leader_terms(leader, body), body)
 
 
-def formation_field(t, y: FormationState, args: Body) -> FormationState:
+def formation_field(t, y: FormationState, args: Body, *, follower_axis: int = 0) -> FormationState:
     """diffrax vector field of a leader and N followers; `args` is the `Body`.
 
-    The leader's quantities are computed once per evaluation and shared by every
-    follower; followers are batched with vmap.
+    `y.relative` is `(N, 6)`, or `(6, N)` with `follower_axis=1`. The leader's quantities
+    are computed once per evaluation and shared by every follower; followers are
+    batched with vmap.
     """
     del t
     body = args
     terms = leader_terms(y.leader, body)
-    d_rel = jax.vmap(follower_derivative, in_axes=(0, None, None))(y.relative, terms, body)
-    return FormationState(leader_derivative(y.leader, body), d_rel)
+    batched = jax.vmap(
+        follower_derivative, in_axes=(follower_axis, None, None), out_axes=follower_axis
+    )
+    return FormationState(leader_derivative(y.leader, body), batched(y.relative, terms, body))

@@ -1,5 +1,6 @@
 """Propagation of a leader and its followers with diffrax."""
 
+import functools
 from typing import Literal
 
 import diffrax
@@ -69,7 +70,7 @@ class _FormationNorm(eqx.Module):
 
     def __call__(self, err: FormationState):
         leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
-        followers = jnp.sqrt(jnp.mean((err.relative / self.relative_scale) ** 2, axis=-1))
+        followers = jnp.sqrt(jnp.mean((err.relative / self.relative_scale) ** 2, axis=0))
         return jnp.maximum(leader, jnp.max(followers, initial=0.0))
 
 
@@ -84,7 +85,7 @@ def _error_scales(leader0, rel0, body, rtol, atol):
     n = jnp.sqrt(body.mu / (p / (1 - ecc2)) ** 3)
     sep = jnp.linalg.norm(rel0[:, :3], axis=-1)
     pos = rtol * sep + atol
-    relative_scale = jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=-1)
+    relative_scale = jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=0)
     return leader_scale, relative_scale
 
 
@@ -112,13 +113,15 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
         # alone costs millimetres. Ending steps on the output times avoids it.
         controller = diffrax.ClipStepSizeController(controller, step_ts=ts)
+    # Followers are stored (6, N) inside the solve: each state component is then
+    # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(formation_field),
+        diffrax.ODETerm(functools.partial(formation_field, follower_axis=1)),
         solver,
         t0=ts[0],
         t1=ts[-1],
         dt0=dt0,
-        y0=FormationState(leader0, rel0),
+        y0=FormationState(leader0, rel0.T),
         args=body,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller,
@@ -127,7 +130,8 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         throw=throw,
         progress_meter=progress_meter,
     )
-    return sol.ts, sol.ys.leader, sol.ys.relative, sol.stats["num_accepted_steps"], sol.result
+    relative = jnp.swapaxes(sol.ys.relative, -1, -2)
+    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result
 
 
 def check_times(ts):
