@@ -17,8 +17,9 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
-import formation_jax as fj  # noqa: E402
 from reference import MU, kepler_to_eci, propagate_eci_extended, relative_lvlh  # noqa: E402
+
+import formation_jax as fj  # noqa: E402
 
 
 def scenario(rp, e, sep, orbits=20, seed=0):
@@ -44,9 +45,13 @@ def scenario(rp, e, sep, orbits=20, seed=0):
 
 
 def main():
-    cases = {"LEO 700 km, e=0.001": (7078.137 * 0.999, 0.001), "rp 6687 km, e=0.74": (6687.0, 0.74)}
+    cases = {
+        "LEO 700 km, e=0.001": (7078.137 * 0.999, 0.001),
+        "rp 6687 km, e=0.74": (6687.0, 0.74),
+    }
     settings = [(1e-9, 1e-10), (1e-10, 1e-11), (1e-11, 1e-12), (1e-12, 1e-13)]
-    print(f"{'case':<22} {'rtol':>7} {'atol km':>8} {'steps':>6} {'max err mm':>11} {'run s':>6} {'max sep km':>8}")
+    print(f"{'case':<22} {'rtol':>7} {'atol km':>8} {'steps':>6} {'max err mm':>11} "
+          f"{'run s':>6} {'max sep km':>8}")
     for name, (rp, e) in cases.items():
         leader0, rel0, ts, truth = scenario(rp, e, 50.0)
         for rtol, atol in settings:

@@ -28,7 +28,7 @@ def propagate_eci(r0, v0, ts, mu=MU, re=RE, j2=J2, rtol=1e-13, atol=1e-15):
     one's step size never sets another's."""
     r0, v0 = np.atleast_2d(r0), np.atleast_2d(v0)
     rs, vs = [], []
-    for ri, vi in zip(r0, v0):
+    for ri, vi in zip(r0, v0, strict=True):
         def f(t, s):
             return np.concatenate([s[3:], j2_accel(s[:3], mu, re, j2)])
 
@@ -48,8 +48,8 @@ def propagate_formation_eci(r_l, v_l, r_f, v_f, ts, mu=MU, re=RE, j2=J2, rtol=1e
     which would swamp a 1 mm check. Returns leader r, v (T, 3) and follower r, v
     (T, M, 3)."""
     r_f, v_f = np.atleast_2d(r_f), np.atleast_2d(v_f)
-    rs, vs = [], []
-    for rf, vf in zip(r_f, v_f):
+    rs = []
+    for rf, vf in zip(r_f, v_f, strict=True):
         def f(t, s):
             rl, drho = s[:3], s[6:9]
             al = j2_accel(rl, mu, re, j2)
@@ -153,7 +153,7 @@ def propagate_eci_extended(r0, v0, ts, mu=MU, re=RE, j2=J2, tol=1e-19):
     ta = hy.taylor_adaptive(eqs, np.zeros(6, dtype=ld), fp_type=ld, tol=ld(tol))
     grid = np.asarray(ts, dtype=ld)
     rs, vs = [], []
-    for ri, vi in zip(r0, v0):
+    for ri, vi in zip(r0, v0, strict=True):
         ta.time = grid[0]
         ta.state[:] = np.concatenate([ri, vi]).astype(ld)
         out = ta.propagate_grid(grid)
@@ -284,7 +284,7 @@ def relative_truth(r_l, v_l, r_f, v_f, ts, mu=MU, re=RE, j2=J2, rtol=3e-14):
     cancellation-free offset acceleration."""
     r_f, v_f = np.atleast_2d(r_f), np.atleast_2d(v_f)
     out = []
-    for rf, vf in zip(r_f, v_f):
+    for rf, vf in zip(r_f, v_f, strict=True):
         def f(t, s):
             rl, d = s[:3], s[6:9]
             return np.concatenate(
