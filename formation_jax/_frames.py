@@ -2,10 +2,17 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._validate import check_last_axis, require, require_finite
+from ._validate import (
+    array_namespace,
+    check_last_axis,
+    host_values,
+    require,
+    require_finite,
+)
 
 
 def lvlh_to_eci_matrix(
@@ -75,25 +82,28 @@ def check_leader(leader, body: Body, name: str = "leader"):
     """Structural and value checks on a leader state; returns it."""
     leader = jnp.asarray(leader)
     check_last_axis(leader, 6, name)
-    leader = require_finite(leader, name)
-    r, vx, h = leader[..., 0], leader[..., 1], leader[..., 2]
-    leader = require(leader, r <= 0, f"{name}: radius r must be > 0 km", shown=r)
-    leader = require(leader, h <= 0, f"{name}: angular momentum h must be > 0 km^2/s", shown=h)
+    xp = array_namespace(leader, body.mu, body.radius)
+    vals = host_values(leader) if xp is np else leader
+    vals = require_finite(vals, name)
+    r, vx, h = vals[..., 0], vals[..., 1], vals[..., 2]
+    vals = require(vals, r <= 0, f"{name}: radius r must be > 0 km", shown=r)
+    vals = require(vals, h <= 0, f"{name}: angular momentum h must be > 0 km^2/s", shown=h)
     p = h**2 / body.mu
-    ecc = jnp.hypot(p / r - 1.0, vx * h / body.mu)
-    leader = require(
-        leader, ecc >= 1, f"{name}: orbit must be elliptic, eccentricity e < 1", shown=ecc
+    ecc = xp.hypot(p / r - 1.0, vx * h / body.mu)
+    vals = require(
+        vals, ecc >= 1, f"{name}: orbit must be elliptic, eccentricity e < 1", shown=ecc
     )
     r_perigee = p / (1.0 + ecc)
-    leader = require(
-        leader,
+    vals = require(
+        vals,
         r_perigee <= body.radius,
         f"{name}: perigee radius must exceed the body's radius {float(body.radius)} km"
         if not _traced(body.radius)
         else f"{name}: perigee radius must exceed the body's radius",
         shown=r_perigee,
     )
-    return leader
+    # Concrete values were checked on the host; traced ones carry the checks with them.
+    return leader if xp is np else vals
 
 
 def _traced(x) -> bool:

@@ -6,13 +6,21 @@ from typing import Literal
 import diffrax
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._body import EARTH, Body
 from ._dynamics import FormationState, formation_field
 from ._frames import check_leader
 from ._relative import eci_from_relative
-from ._validate import check_last_axis, require, require_finite, warn_if_low_precision
+from ._validate import (
+    array_namespace,
+    check_last_axis,
+    host_values,
+    require,
+    require_finite,
+    warn_if_low_precision,
+)
 
 # Defaults chosen by tests/test_accuracy.py and docs in README ("Accuracy and cost"):
 # relative positions within 1 mm of an ECI truth over 20 orbits, separations to 50 km,
@@ -138,22 +146,26 @@ def check_times(ts):
     ts = jnp.asarray(ts)
     if ts.ndim != 1 or ts.shape[0] < 2:
         raise ValueError(f"ts must be a 1-d array of at least 2 times, got shape {ts.shape}")
-    ts = require_finite(ts, "ts")
-    steps = jnp.diff(ts)
-    return require(
-        ts, steps <= 0, "ts must be strictly increasing; step ts[i+1] - ts[i]", shown=steps
+    xp = array_namespace(ts)
+    vals = require_finite(host_values(ts), "ts")
+    steps = xp.diff(vals)
+    vals = require(
+        vals, steps <= 0, "ts must be strictly increasing; step ts[i+1] - ts[i]", shown=steps
     )
+    return ts if xp is np else vals
 
 
 def check_relative(rel0, leader0, body, name="rel0"):
     rel0 = jnp.asarray(rel0)
     check_last_axis(rel0, 6, name, max_ndim=2)
-    rel0 = require_finite(rel0, name)
-    rho = rel0[..., :3]
-    r_f = jnp.linalg.norm(jnp.array([1.0, 0.0, 0.0]) * leader0[0] + rho, axis=-1)
-    return require(
-        rel0, r_f <= body.radius, f"{name}: follower is inside the body, radius r_j (km)", shown=r_f
+    xp = array_namespace(rel0, leader0, body.radius)
+    vals = require_finite(host_values(rel0) if xp is np else rel0, name)
+    r = host_values(leader0[0]) if xp is np else leader0[0]
+    r_f = xp.sqrt((r + vals[..., 0]) ** 2 + vals[..., 1] ** 2 + vals[..., 2] ** 2)
+    vals = require(
+        vals, r_f <= body.radius, f"{name}: follower is inside the body, radius r_j (km)", shown=r_f
     )
+    return rel0 if xp is np else vals
 
 
 def propagate(
@@ -227,7 +239,12 @@ def propagate(
     single = rel0.ndim == 1
     rel = rel0[None] if single else rel0
     dtype = jnp.result_type(leader0, rel, ts)
-    leader0, rel, ts = (x.astype(dtype) for x in (leader0, rel, ts))
+    # Casting also drops weak types, which would otherwise give filter_jit a new
+    # signature; arrays that are already strongly typed in `dtype` skip the dispatch.
+    leader0, rel, ts = (
+        x if x.dtype == dtype and getattr(x, "weak_type", True) is False else x.astype(dtype)
+        for x in (leader0, rel, ts)
+    )
     solver = diffrax.Dopri8() if solver is None else solver
     if model == "linear":
         from ._linear import _apply_stm, _solve_stm  # _linear imports this module

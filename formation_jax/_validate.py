@@ -22,6 +22,21 @@ def _is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
+def array_namespace(*xs):
+    """numpy when every value is concrete, else jax.numpy.
+
+    Checks of concrete inputs then run on the host in microseconds instead of
+    dispatching a dozen small jax operations on every call; under a user's jit, vmap or
+    grad they stay traceable.
+    """
+    return np if _is_concrete(*xs) else jnp
+
+
+def host_values(x):
+    """`x` as a numpy array when concrete, else `x` itself (a tracer)."""
+    return np.asarray(x) if _is_concrete(x) else x
+
+
 def require(x, bad, what: str, shown=None):
     """Return `x` unchanged, raising `ValueError` where any entry of `bad` is True.
 
@@ -47,7 +62,7 @@ def require(x, bad, what: str, shown=None):
 
 def require_finite(x, name: str):
     """Reject NaN or infinite entries of `x`, naming the array."""
-    return require(x, ~jnp.isfinite(x), f"{name} must be finite", shown=x)
+    return require(x, ~array_namespace(x).isfinite(x), f"{name} must be finite", shown=x)
 
 
 def check_last_axis(x, size: int, name: str, *, max_ndim: int | None = None):
