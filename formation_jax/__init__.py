@@ -26,6 +26,7 @@ from ._elements import eci_to_elements as eci_to_elements
 from ._elements import elements_to_eci as elements_to_eci
 from ._elements import leader_elements as leader_elements
 from ._elements import leader_from_elements as leader_from_elements
+from ._elements import leader_mean_motion as leader_mean_motion
 from ._fidelity import FidelityStudy as FidelityStudy
 from ._fidelity import ModelFidelity as ModelFidelity
 from ._fidelity import fidelity_study as fidelity_study

@@ -15,27 +15,14 @@ def _enable_x64():
 def _demo_formation(alt_km, inc_deg, radius_km, n_followers):
     """A leader in a near-circular orbit and followers evenly phased on a projected
     circular orbit, from the Hill/CW conditions (y'0 = -2 n x0)."""
-    import jax.numpy as jnp
     import numpy as np
 
     import formation_jax as fj
 
     a = float(fj.EARTH.radius) + alt_km
     leader0 = fj.leader_from_elements(a, 1e-3, np.radians(inc_deg), 0.5, 0.0, 0.0)
-    n = np.sqrt(float(fj.EARTH.mu) / a**3)
-    alpha = 2 * np.pi * np.arange(n_followers) / n_followers
-    rel0 = np.stack(
-        [
-            0.5 * radius_km * np.sin(alpha),
-            radius_km * np.cos(alpha),
-            radius_km * np.sin(alpha),
-            0.5 * radius_km * n * np.cos(alpha),
-            -radius_km * n * np.sin(alpha),
-            radius_km * n * np.cos(alpha),
-        ],
-        axis=-1,
-    )
-    return leader0, jnp.asarray(rel0), 2 * np.pi / n
+    rel0 = fj.hcw_initial_conditions(leader0, fj.evenly_phased_pco(radius_km, n_followers))
+    return leader0, rel0, 2 * np.pi / float(fj.leader_mean_motion(leader0))
 
 
 def _table(traj, fj, np):

@@ -120,6 +120,12 @@ def leader_from_elements(
     return jnp.stack([r, v_r, r * v_t, raan, i, argp + nu], axis=-1)
 
 
+def leader_mean_motion(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
+    """Mean motion sqrt(mu / a^3), rad/s, of the osculating orbit of a leader state."""
+    a = leader_elements(leader, body)[0]
+    return jnp.sqrt(body.mu / a**3)
+
+
 def leader_elements(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
     """Osculating (a, e, i, raan, argp, nu) of a leader state, each `(*batch)`."""
     leader = jnp.asarray(leader)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._elements import elements_to_eci, leader_elements
+from ._elements import elements_to_eci, leader_elements, leader_mean_motion
 from ._frames import check_leader
 from ._geometry import RelativeOrbit
 from ._mean_elements import (
@@ -48,8 +48,7 @@ def hcw_initial_conditions(
 
 @eqx.filter_jit
 def _hcw(leader0, geometry, body):
-    a = leader_elements(leader0, body)[0]
-    return geometry.hill_state(jnp.sqrt(body.mu / a**3))
+    return geometry.hill_state(leader_mean_motion(leader0, body))
 
 
 def ss_initial_conditions(

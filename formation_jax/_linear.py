@@ -14,8 +14,9 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._body import EARTH, Body
 from ._dynamics import leader_derivative, leader_terms
+from ._elements import leader_mean_motion
 from ._frames import check_leader
-from ._propagate import _adjoint, check_times
+from ._propagate import _adjoint, check_times, leader_error_scale, step_controller
 from ._validate import warn_if_low_precision
 
 
@@ -148,25 +149,11 @@ class _STMNorm(eqx.Module):
         return jnp.maximum(leader, jnp.max(cols) / self.rtol)
 
 
-def _mean_motion(leader0, body):
-    r, vx, h = leader0[0], leader0[1], leader0[2]
-    p = h**2 / body.mu
-    ecc2 = (p / r - 1) ** 2 + (vx * h / body.mu) ** 2
-    return jnp.sqrt(body.mu / (p / (1 - ecc2)) ** 3)
-
-
 @eqx.filter_jit
 def _solve_stm(leader0, ts, body, rtol, solver, max_steps, adjoint, throw, progress_meter,
                dt0, step_to_outputs):
-    r, h = leader0[0], leader0[2]
-    one = jnp.ones_like(r)
-    leader_scale = rtol * jnp.stack([r, h / r, h, one, one, one])
-    # atol=1, rtol=0 hands the raw error to the norm, which applies the scales.
-    controller = diffrax.PIDController(
-        rtol=0.0, atol=1.0, norm=_STMNorm(leader_scale, _mean_motion(leader0, body), rtol)
-    )
-    if step_to_outputs:
-        controller = diffrax.ClipStepSizeController(controller, step_ts=ts)
+    norm = _STMNorm(leader_error_scale(leader0, rtol), leader_mean_motion(leader0, body), rtol)
+    controller = step_controller(norm, ts, step_to_outputs)
     eye = jnp.eye(6, dtype=leader0.dtype)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_stm_field),

@@ -26,17 +26,23 @@ def true_to_mean_anomaly(nu: ArrayLike, e: ArrayLike) -> Array:
     return ecc_anom - e * jnp.sin(ecc_anom)
 
 
-def mean_to_true_anomaly(m: ArrayLike, e: ArrayLike, iterations: int = 12) -> Array:
-    """True anomaly (rad) from the mean anomaly by Newton's method on Kepler's equation
-    (a fixed number of iterations, so it is differentiable and jittable; 12 converge to
-    machine precision for e < 0.9)."""
-    m, e = jnp.asarray(m), jnp.asarray(e)
+def eccentric_anomaly(m: ArrayLike, e: ArrayLike, iterations: int = 12) -> Array:
+    """Eccentric anomaly (rad) from the mean anomaly by Newton's method on Kepler's
+    equation, continuous in `m` (revolutions kept). A fixed number of iterations keeps it
+    differentiable in both modes and jittable; 12 converge to machine precision for
+    e < 0.9, 20 for e < 0.99."""
+    m, e = jnp.broadcast_arrays(jnp.asarray(m), jnp.asarray(e))
 
     def newton(_, ecc_anom):
         return ecc_anom - (ecc_anom - e * jnp.sin(ecc_anom) - m) / (1 - e * jnp.cos(ecc_anom))
 
-    m, e = jnp.broadcast_arrays(m, e)
-    ecc_anom = jax.lax.fori_loop(0, iterations, newton, m + e * jnp.sin(m))
+    return jax.lax.fori_loop(0, iterations, newton, m + e * jnp.sin(m))
+
+
+def mean_to_true_anomaly(m: ArrayLike, e: ArrayLike, iterations: int = 12) -> Array:
+    """True anomaly (rad), in (-pi, pi], from the mean anomaly (see `eccentric_anomaly`)."""
+    m, e = jnp.broadcast_arrays(jnp.asarray(m), jnp.asarray(e))
+    ecc_anom = eccentric_anomaly(m, e, iterations)
     return 2 * jnp.arctan2(
         jnp.sqrt(1 + e) * jnp.sin(ecc_anom / 2), jnp.sqrt(1 - e) * jnp.cos(ecc_anom / 2)
     )

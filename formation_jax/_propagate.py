@@ -11,6 +11,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._body import EARTH, Body
 from ._dynamics import FormationState, formation_field
+from ._elements import leader_mean_motion
 from ._frames import check_leader
 from ._relative import eci_from_relative
 from ._validate import (
@@ -82,15 +83,29 @@ class _FormationNorm(eqx.Module):
         return jnp.maximum(leader, jnp.max(followers, initial=0.0))
 
 
-def _error_scales(leader0, rel0, body, rtol, atol):
-    r, vx, h = leader0[0], leader0[1], leader0[2]
+def leader_error_scale(leader0, rtol):
+    """Per-component error scale of the leader state: rtol times (r, speed, h, 1 rad)."""
+    r, h = leader0[0], leader0[2]
     one = jnp.ones_like(r)
-    leader_scale = rtol * jnp.stack([r, h / r, h, one, one, one])
+    return rtol * jnp.stack([r, h / r, h, one, one, one])
+
+
+def step_controller(norm, ts, step_to_outputs):
+    """PID control on `norm` of the raw error (atol=1, rtol=0 hand it over unscaled; the
+    norm applies each satellite's own scales), optionally ending steps on `ts`."""
+    controller = diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm)
+    if step_to_outputs:
+        # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
+        # alone costs millimetres. Ending steps on the output times avoids it.
+        controller = diffrax.ClipStepSizeController(controller, step_ts=ts)
+    return controller
+
+
+def _error_scales(leader0, rel0, body, rtol, atol):
+    leader_scale = leader_error_scale(leader0, rtol)
     # Follower velocities are scaled by the mean motion: a velocity error dv shifts the
     # follower's semi-major axis and so grows into along-track drift ~ dv / n per orbit.
-    p = h**2 / body.mu
-    ecc2 = (p / r - 1) ** 2 + (vx * h / body.mu) ** 2
-    n = jnp.sqrt(body.mu / (p / (1 - ecc2)) ** 3)
+    n = leader_mean_motion(leader0, body)
     sep = jnp.linalg.norm(rel0[:, :3], axis=-1)
     pos = rtol * sep + atol
     relative_scale = jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=0)
@@ -113,14 +128,9 @@ def _adjoint(adjoint):
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
                      progress_meter, dt0, step_to_outputs):
     leader_scale, relative_scale = _error_scales(leader0, rel0, body, rtol, atol)
-    # atol=1, rtol=0 hands the raw error to the norm, which applies the scales above.
-    controller = diffrax.PIDController(
-        rtol=0.0, atol=1.0, norm=_FormationNorm(leader_scale, relative_scale)
+    controller = step_controller(
+        _FormationNorm(leader_scale, relative_scale), ts, step_to_outputs
     )
-    if step_to_outputs:
-        # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
-        # alone costs millimetres. Ending steps on the output times avoids it.
-        controller = diffrax.ClipStepSizeController(controller, step_ts=ts)
     # Followers are stored (6, N) inside the solve: each state component is then
     # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(

@@ -24,6 +24,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._elements import leader_elements
+from ._mean_elements import eccentric_anomaly, true_to_mean_anomaly
 
 
 def schweighart_sedwick_constants(
@@ -284,8 +286,6 @@ class KeplerReference(NamedTuple):
 
 def kepler_reference(leader: Float[ArrayLike, "6"], body: Body = EARTH) -> KeplerReference:
     """The osculating Keplerian orbit of a leader state (r, vx, h, raan, inc, theta)."""
-    from ._elements import leader_elements
-
     a, e, _, _, _, nu = leader_elements(leader, body)
     return KeplerReference(a, e, nu, jnp.asarray(body.mu))
 
@@ -293,19 +293,8 @@ def kepler_reference(leader: Float[ArrayLike, "6"], body: Body = EARTH) -> Keple
 def _true_anomaly(ref: KeplerReference, t):
     """Keplerian true anomaly at time t (s), unwrapped (continuous in t)."""
     e = ref.e
-    n = jnp.sqrt(ref.mu / ref.a**3)
-    e0 = 2 * jnp.arctan(jnp.sqrt((1 - e) / (1 + e)) * jnp.tan(ref.nu0 / 2))
-    m0 = e0 - e * jnp.sin(e0)
-    m = m0 + n * t
-    # Solve Kepler's equation for the eccentric anomaly relative to M, which keeps the
-    # revolution count: E = M + d with d periodic.
-    big_e = m + e * jnp.sin(m) / (1 - e * jnp.cos(m) + 1e-300)
-    def newton(_, big_e):
-        return big_e - (big_e - e * jnp.sin(big_e) - m) / (1 - e * jnp.cos(big_e))
-
-    # A fixed count (converged to double precision well before 20 for e < 0.99) keeps it
-    # differentiable in both modes.
-    big_e = jax.lax.fori_loop(0, 20, newton, big_e)
+    m = true_to_mean_anomaly(ref.nu0, e) + jnp.sqrt(ref.mu / ref.a**3) * t
+    big_e = eccentric_anomaly(m, e, iterations=20)
     # nu - E is periodic; add it to E to keep the revolutions.
     nu_minus_e = 2 * jnp.arctan2(
         (jnp.sqrt(1 + e) - jnp.sqrt(1 - e)) * jnp.sin(big_e / 2) * jnp.cos(big_e / 2),
