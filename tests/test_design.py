@@ -8,8 +8,7 @@ leader's argument of latitude from cross products. Nothing of the library's prop
 frames or fit is on this path.
 """
 
-import time
-
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -169,11 +168,24 @@ def test_mixed_formation_in_one_call(leo):
     assert abs(float(g.y_offset[7]) - 0.3) < 0.003 and float(g.z_amplitude[7]) < 1e-3
 
 
-def test_repeated_design_is_fast(leo, pco90):
-    # Same shapes as the fixture's design: no recompilation, the design itself is cheap.
-    start = time.perf_counter()
-    res = bounded_pco(jnp.asarray(leo[2]), 1.5, 30 * DEG, n_orbits=15)
-    assert time.perf_counter() - start < 3.0
+def test_repeated_design_does_not_recompile(leo, pco90):
+    # Same shapes as the fixture's design: the compiled drift-and-Jacobian kernel is
+    # reused (speed itself is measured in benchmarks, not asserted here).
+    traces = []
+
+    def listener(event, duration, **kwargs):
+        del duration
+        if event.endswith("jaxpr_trace_duration") and "_drift_and_jacobian" in str(
+            kwargs.get("fun_name", "")
+        ):
+            traces.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        res = bounded_pco(jnp.asarray(leo[2]), 1.5, 30 * DEG, n_orbits=15)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert traces == []
     assert abs(float(res.drift_after.along_track)) < 1e-6
 
 
