@@ -19,6 +19,10 @@ if TYPE_CHECKING:
     from ._body import Body as Body
     from ._cache import default_cache_dir as default_cache_dir
     from ._cache import enable_compilation_cache as enable_compilation_cache
+    from ._conventions import LOCAL_FRAMES as LOCAL_FRAMES
+    from ._conventions import local_frame_rotation as local_frame_rotation
+    from ._conventions import relative_from_frame as relative_from_frame
+    from ._conventions import relative_to_frame as relative_to_frame
     from ._covariance import CovariancePrediction as CovariancePrediction
     from ._covariance import linear_covariance as linear_covariance
     from ._covariance import predict_covariance as predict_covariance
