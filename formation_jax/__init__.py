@@ -90,6 +90,10 @@ if TYPE_CHECKING:
     from ._montecarlo import failure_reasons as failure_reasons
     from ._montecarlo import gaussian_sampler as gaussian_sampler
     from ._montecarlo import monte_carlo as monte_carlo
+    from ._oem import OemEphemeris as OemEphemeris
+    from ._oem import read_oem as read_oem
+    from ._oem import trajectory_from_oem as trajectory_from_oem
+    from ._oem import write_oem as write_oem
     from ._propagate import Trajectory as Trajectory
     from ._propagate import propagate as propagate
     from ._reference_models import KeplerReference as KeplerReference
