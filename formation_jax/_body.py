@@ -30,3 +30,4 @@ class Body(eqx.Module):
 # Python floats are weakly typed, so EARTH adopts the dtype of the states it meets
 # (float64 under x64, float32 otherwise) instead of forcing one at import time.
 EARTH = Body(mu=398600.4418, radius=6378.137, j2=1.08262668e-3)
+"""The Earth: mu = 398600.4418 km^3/s^2, equatorial radius 6378.137 km, J2 = 1.08262668e-3."""

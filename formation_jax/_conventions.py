@@ -31,6 +31,7 @@ from ._validate import check_last_axis
 # Frames whose axes coincide with this library's LVLH.
 _SAME_AS_LVLH = ("lvlh", "rtn", "rsw", "ric", "hill", "qsw")
 LOCAL_FRAMES = (*_SAME_AS_LVLH, "ccsds_lvlh", "tnw", "ntw")
+"""Names accepted by `relative_to_frame`, `relative_from_frame` and `local_frame_rotation`."""
 _VELOCITIES = ("rotating", "inertial")
 
 

@@ -32,11 +32,15 @@ from ._propagate import (
 )
 
 # Failure codes are bit flags: one sample may fail for several reasons.
-FAIL_INPUT = 1  # sampled initial state invalid: non-finite, not an elliptic orbit
-#                 above the surface, or a follower inside the body
-FAIL_SOLVER = 2  # the solver did not reach ts[-1] (e.g. max_steps), see Trajectory.result
-FAIL_NONFINITE = 4  # NaN or inf in the propagated states
-FAIL_SURFACE = 8  # leader or a follower at or below the body's surface at an output time
+FAIL_INPUT = 1
+"""Failure flag: the sampled initial state is invalid (non-finite, not an elliptic orbit
+above the surface, or a follower inside the body)."""
+FAIL_SOLVER = 2
+"""Failure flag: the solver did not reach `ts[-1]` (e.g. `max_steps`); see `Trajectory.result`."""
+FAIL_NONFINITE = 4
+"""Failure flag: NaN or inf in the propagated states."""
+FAIL_SURFACE = 8
+"""Failure flag: the leader or a follower at or below the body's surface at an output time."""
 
 _REASONS = {
     FAIL_INPUT: "invalid initial state",
