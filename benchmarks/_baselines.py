@@ -18,7 +18,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.integrate import solve_ivp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _requirements import require_extra  # noqa: E402
+
+# Every benchmark that imports this module compares against scipy and heyoka.
+require_extra("bench", Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "this benchmark")
+
+from scipy.integrate import solve_ivp  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import reference as ref  # noqa: E402  (tests/reference.py: plain numpy/scipy truth)

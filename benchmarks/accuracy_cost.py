@@ -5,14 +5,21 @@ extended-precision Cartesian ECI J2 truth (heyoka, 80-bit long double; tests/ref
 and the steps taken, over 20 orbits with 50 km separations, in LEO and at e = 0.74.
 
     python benchmarks/accuracy_cost.py
+
+Needs the `bench` extra (scipy, heyoka): pip install -e ".[bench]"
 """
 
 import os
 import sys
 import time
 
-import jax
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _requirements import require_extra  # noqa: E402
+
+require_extra("bench", "benchmarks/accuracy_cost.py")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))

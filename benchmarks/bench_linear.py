@@ -19,6 +19,8 @@ values).
 
     python benchmarks/bench_linear.py                # about 2-4 minutes on 2 cores
     python benchmarks/bench_linear.py --quick        # N = 1, 1000
+
+Needs the `bench` extra (scipy, heyoka): pip install -e ".[bench]"
 """
 
 import argparse

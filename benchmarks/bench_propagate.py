@@ -17,6 +17,8 @@ each tool then achieved is measured on a separate sample of followers.
     python benchmarks/bench_propagate.py            # N = 1, 100, 10000 (a few minutes)
     python benchmarks/bench_propagate.py --quick    # N = 1, 100
     python benchmarks/bench_propagate.py --n 1000 --json out.json
+
+Needs the `bench` extra (scipy, heyoka): pip install -e ".[bench]"
 """
 
 import argparse

@@ -14,6 +14,7 @@ Compared against: `propagate` of the same formation, same tolerances, same outpu
   run of one chunk comes first).
 
 Run:  python benchmarks/bench_sensitivity.py            (add --quick for 1e3/1e4 samples)
+Needs only the core install (no extra).
 Times are medians of repeated warm calls, wall clock, float64, on whatever
 `jax.devices()` offers (CPU here unless a GPU build of jax is installed).
 """
@@ -29,8 +30,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import formation_jax as fj  # noqa: E402
-from formation_jax._montecarlo import monte_carlo  # noqa: E402
-from formation_jax._sensitivity import stm, trajectory_value_and_grad  # noqa: E402
+
+monte_carlo, stm, trajectory_value_and_grad = fj.monte_carlo, fj.stm, fj.trajectory_value_and_grad
 
 MU = 398600.4418
 A = 7000.0
