@@ -6,14 +6,16 @@ cache ("no cache"). Each job runs in its own fresh `python` subprocess, three wa
 - no cache: JAX's persistent cache off (the library's default for library users);
 - cold cache: `fj.enable_compilation_cache(tmp)` on an empty temporary folder (the first
   run on a machine: it compiles and writes the cache);
-- warm cache: the same call, the same folder, a new process (every later run).
+- warm cache: the same call, the same folder, a new process (every later run);
+- cold/warm, nan: the same two with `EQX_ON_ERROR=nan` (a diagnostic: see `modes` below).
 
 Jobs: `formation-jax --help`; the CLI demo (`formation-jax demo`, four followers, 10
 orbits); the first `propagate`; the first `stm`; the first Monte Carlo chunk
 (`monte_carlo` with one chunk of 256 samples). For each: the wall time of the whole
 process, and, for the library jobs, the import time and the time of the first call
-(compilation included). The demo's "first output" is when its first line is printed,
-i.e. when the solve has finished.
+(compilation included). For the demo: when it prints its first line (the scenario, just
+before the first solve starts: "starts computing") and its first table (the first
+`propagate` done).
 
     python benchmarks/bench_startup.py              # about 3-6 minutes on 2 busy cores
     python benchmarks/bench_startup.py --repeat 2   # median of 2 runs per row
@@ -81,22 +83,27 @@ sys.exit(main({argv!r}))
 """
 
 
-def run(code, env):
+def run(code, env, marker=None):
+    """Wall time of a fresh `python -c code`, the time of its first output line, the time
+    of the first line starting with `marker`, and its output lines."""
     tic = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    first_line_s = None
+    first_line_s = marker_s = None
     lines = []
     for line in proc.stdout:
-        if first_line_s is None:
-            first_line_s = time.perf_counter() - tic
+        now = time.perf_counter() - tic
+        if first_line_s is None and line.strip():
+            first_line_s = now
+        if marker and marker_s is None and line.startswith(marker):
+            marker_s = now
         lines.append(line)
     err = proc.stderr.read()
     proc.wait()
     wall = time.perf_counter() - tic
     if proc.returncode != 0:
         raise RuntimeError(f"subprocess failed ({proc.returncode}):\n{err[-3000:]}")
-    return wall, first_line_s, lines
+    return wall, first_line_s, marker_s, lines
 
 
 def main():
@@ -113,7 +120,7 @@ def main():
     def record(job, mode, samples):
         walls = [s[0] for s in samples]
         row = {"job": job, "mode": mode, "wall_s": statistics.median(walls)}
-        for key in ("first_line_s", "import_s", "first_call_s"):
+        for key in ("first_line_s", "first_table_s", "import_s", "first_call_s"):
             vals = [s[1].get(key) for s in samples if s[1].get(key) is not None]
             if vals:
                 row[key] = statistics.median(vals)
@@ -128,19 +135,34 @@ def main():
     helps = [(run(code, env)[0], {}) for _ in range(max(3, args.repeat))]
     record("formation-jax --help", "-", helps)
 
+    # The last two modes are a diagnostic, not a recommendation: equinox's runtime checks
+    # (`eqx.error_if`, used by diffrax inside every solve) are host callbacks, and JAX does
+    # not write programs with host callbacks to the persistent cache. EQX_ON_ERROR=nan
+    # turns those checks into NaNs instead of exceptions, which shows what the cache could
+    # save if the solve had no callbacks.
+    modes = [
+        ("no cache", False, {}),
+        ("cold cache", True, {}),
+        ("warm cache", True, {}),
+        ("cold, nan", True, {"EQX_ON_ERROR": "nan"}),
+        ("warm, nan", True, {"EQX_ON_ERROR": "nan"}),
+    ]
     for job in ["demo", *JOBS]:
-        with tempfile.TemporaryDirectory(prefix="fj-cache-") as cache:
-            for mode in ("no cache", "cold cache", "warm cache"):
+        with tempfile.TemporaryDirectory(prefix="fj-cache-") as cache, \
+                tempfile.TemporaryDirectory(prefix="fj-cache-nan-") as cache_nan:
+            for mode, cached, extra_env in modes:
+                use = (cache_nan if extra_env else cache) if cached else None
+                job_env = {**env, **extra_env}
                 samples = []
-                for _ in range(args.repeat if mode != "cold cache" else 1):
-                    use = cache if mode != "no cache" else None
+                for _ in range(1 if mode.startswith("cold") else args.repeat):
                     if job == "demo":
                         enable = ENABLE.format(cache=use) if use else ""
-                        wall, first, _ = run(CLI.format(enable=enable, argv=["demo"]), env)
-                        samples.append((wall, {"first_line_s": first}))
+                        code = CLI.format(enable=enable, argv=["demo"])
+                        wall, first, table, _ = run(code, job_env, marker="Hill/CW")
+                        samples.append((wall, {"first_line_s": first, "first_table_s": table}))
                     else:
                         code = PRELUDE.format(cache=use) + CALL.format(job=JOBS[job])
-                        wall, _, lines = run(code, env)
+                        wall, _, _, lines = run(code, job_env)
                         samples.append((wall, json.loads(lines[-1])))
                 record(job, mode, samples)
 
@@ -149,10 +171,12 @@ def main():
           f"load {os.getloadavg()[0]:.1f} at the end; python {platform.python_version()}")
     by = {(r["job"], r["mode"]): r for r in rows}
     for job in ["demo", *JOBS]:
-        cold, warm = by[(job, "no cache")], by[(job, "warm cache")]
-        key = "first_call_s" if "first_call_s" in cold else "wall_s"
-        print(f"{job:18s} warm cache / no cache: process {warm['wall_s'] / cold['wall_s']:.2f}, "
-              f"{key.removesuffix('_s')} {warm[key] / cold[key]:.2f}")
+        base = by[(job, "no cache")]
+        key = "first_call_s" if "first_call_s" in base else "first_table_s"
+        for mode in ("warm cache", "warm, nan"):
+            warm = by[(job, mode)]
+            print(f"{job:18s} {mode} / no cache: process {warm['wall_s'] / base['wall_s']:.2f}, "
+                  f"{key.removesuffix('_s')} {warm[key] / base[key]:.2f}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
 
