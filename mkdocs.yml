@@ -2,6 +2,11 @@ site_name: formation_jax
 site_description: Satellite formation flying under J2 in JAX
 docs_dir: docs
 strict: true
+# With strict, a link to a missing page or heading fails the build.
+validation:
+  links:
+    not_found: warn
+    anchors: warn
 
 theme:
   name: material
