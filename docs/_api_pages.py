@@ -29,8 +29,22 @@ def module_summary(module: str) -> str:
     return doc.split("\n\n")[0].replace("\n", " ").strip()
 
 
+# Nicer titles for a few modules; any other module gets its name, capitalized.
+_TITLES = {
+    "_body": "Central body",
+    "_cache": "Compilation cache",
+    "_conventions": "Local orbital frames",
+    "_frames": "LVLH frame and leader state",
+    "_montecarlo": "Monte Carlo",
+    "_oem": "CCSDS OEM files",
+    "_propagate": "Propagation",
+    "_relative": "Relative states",
+    "_validate": "Input checks and warnings",
+}
+
+
 def page_title(module: str) -> str:
-    return module.lstrip("_").replace("_", " ").capitalize()
+    return _TITLES.get(module, module.lstrip("_").replace("_", " ").capitalize())
 
 
 def api_pages() -> dict[str, tuple[str, list[str]]]:
