@@ -6,6 +6,8 @@ import ast
 import importlib.util
 import json
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -94,3 +96,13 @@ def test_notebooks_use_only_the_public_api(notebook):
             continue
         src = "".join(cell["source"])
         assert "formation_jax._" not in src and "from formation_jax import" not in src, src[:300]
+
+
+def test_import_is_lazy():
+    # `import formation_jax` (and with it `formation-jax --help`) must not pay for JAX;
+    # the first public name used imports what it needs.
+    code = (
+        "import sys, formation_jax as fj; assert 'jax' not in sys.modules, 'jax imported';"
+        "fj.relative_to_frame; assert 'jax' in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
