@@ -4,7 +4,7 @@ The unknowns are corrections to each follower's initial relative VELOCITY; its i
 position stays that of the analytical guess, which pins the requested geometry (radius,
 phase, offset). Only the along-track drift can be removed by initial conditions without
 changing the geometry; it comes from a mismatch of mean along-track rates, which the
-velocity (the follower's semi-major axis) sets, so a correction of millimetres per
+velocity (the follower's mean semi-major axis) sets, so a correction of millimetres per
 second at most is needed and the geometry moves by a fraction of a millimetre. The
 cross-track drift that an inclination difference causes (the geometry fixes delta_i)
 cannot be removed this way and is reported, not optimized: trading it away would mean
@@ -12,19 +12,20 @@ shrinking the cross-track motion. The result reports the fitted geometry next to
 requested one, so "held" is checked, not assumed.
 
 The objective is half the sum of squares of the followers' along-track drifts (in
-mm/orbit) from `drift` over the horizon, evaluated through `propagate`. All followers
-are propagated together in one solve, and their problems are independent, so one
-forward-mode tangent per velocity component, applied to every follower at once, gives
-the whole gradient: three JVPs whatever N. Measured at 700 km, 15 orbits, one
-follower, 2 CPU cores: reverse mode (`jax.value_and_grad`, checkpointed) compiles in
-7.7 s and runs in 0.058 s; the three forward tangents compile in 3.9 s and run in
-0.025 s, so forward mode is used. The optimizer is optax's L-BFGS with unit learning
-rate and a backtracking step check done outside jit, so that the compiled kernel is
-shared by every later design of the same shapes (N followers, number of samples).
-From the mean-element guess it converges in one or two iterations, because the drift
-is nearly linear in the velocity correction. In the loop the solver runs at rtol 1e-8
-with interpolated output, which resolves the drift to ~1e-5 m/orbit (checked against
-rtol 1e-12 with steps ending on the output times).
+mm/orbit) over the horizon, measured with the unbiased two-phase fit of `drift` (the
+in-plane ellipse turns with the perigee, so a fit in harmonics of u alone is biased by
+~2 pi eps^2 rho per orbit, and an optimizer drives that biased number to zero while the
+truth drifts). The horizon is a whole number of the leader's in-plane (anomalistic)
+periods. All followers are propagated together in one solve, and their problems are
+independent, so one forward-mode tangent per velocity component, applied to every
+follower at once, gives the whole gradient: three JVPs whatever N. The optimizer is
+optax's L-BFGS with unit learning rate and a backtracking step check done outside jit,
+so that the compiled kernel is shared by every later design of the same shapes.
+
+The design is then checked over `check_factor` times the horizon at the propagator's
+default (tight) tolerances, with the same unbiased measure, together with the analytical
+guess: `drift_before`/`drift_after` are those long-horizon figures, and if the optimized
+conditions do not beat the guess there, the guess is returned (`improved` is False).
 """
 
 import time
@@ -38,10 +39,20 @@ import optax
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._drift import Drift, drift_basis, drift_from_projector, drift_projector
+from ._drift import (
+    Drift,
+    along_track_rows,
+    drift_basis,
+    drift_from_projector,
+    drift_phases,
+    drift_projector,
+    in_plane_harmonics,
+    trajectory_drift,
+)
 from ._elements import leader_elements
 from ._geometry import RelativeOrbit, pco
 from ._initial_conditions import initial_conditions
+from ._mean_elements import j2_secular_rates, osculating_to_mean, true_to_mean_anomaly
 from ._propagate import propagate
 
 _METHODS = ("mean", "ss", "hcw")
@@ -50,20 +61,24 @@ _MAX_BACKTRACK = 12
 
 
 class GeometryError(NamedTuple):
-    """How far the fitted mid-horizon geometry is from the requested one.
+    """How far the fitted geometry at the start of the horizon is from the requested one
+    (fitted over the long check horizon, so the figures are those of the mean motion).
 
     - `amplitude`: largest relative error of the x, y and z first-harmonic amplitudes
       (against A, 2 A and B; zero requested amplitudes are skipped), `(*N)`.
     - `cross_phase`: error of the cross-track phase, rad, `(*N)`.
-    - `in_plane_phase`: error of the in-plane phase, rad, `(*N)`. Under J2 the in-plane
-      motion runs at the anomalistic rate and the cross-track one at the draconitic
-      rate, so this grows by ~ (argp_dot / n) u, about 2.5 deg at mid-horizon over 15
-      orbits at 45 deg, for any initial conditions.
+    - `in_plane_phase`: error of the in-plane phase, rad, `(*N)`.
+    - `shear_per_orbit`: rad per orbit by which the in-plane phase falls behind the
+      cross-track one under J2 (the in-plane motion runs at the anomalistic rate, the
+      cross-track one at the draconitic rate), for any initial conditions: about
+      0.36 deg per orbit at 45 deg in LEO, so a PCO's in-plane and cross-track phases
+      part by that much per orbit.
     """
 
     amplitude: Array
     cross_phase: Array
     in_plane_phase: Array
+    shear_per_orbit: Array
 
 
 class DesignResult(NamedTuple):
@@ -72,13 +87,17 @@ class DesignResult(NamedTuple):
     - `rel0`: designed LVLH initial states, `(6,)` or `(N, 6)`, km and km/s.
     - `rel0_guess`: the analytical starting point (`guess` method).
     - `guess`: name of the starting method, `"mean"`, `"ss"` or `"hcw"`.
-    - `drift_before`, `drift_after`: `Drift` of the guess and of the design over the
-      horizon in the nonlinear model (km per orbit).
+    - `drift_before`, `drift_after`: `Drift` of the guess and of `rel0` over
+      `check_orbits` orbits at the propagator's default tolerances, unbiased measure
+      (km per anomalistic orbit).
     - `geometry`: the requested `RelativeOrbit`.
-    - `geometry_error`: `GeometryError` of the design.
-    - `n_orbits`: horizon, orbits of the leader.
+    - `geometry_error`: `GeometryError` of `rel0`.
+    - `n_orbits`: design horizon, in-plane orbits of the leader.
+    - `check_orbits`: horizon of the check that `drift_before`/`drift_after` report.
     - `iterations`: optimizer iterations taken.
-    - `seconds`: wall time of the design, including compilation.
+    - `improved`: whether the optimized conditions beat the guess over the check
+      horizon for every follower; where not, `rel0` is the guess for that follower.
+    - `seconds`: wall time of the design, including compilation and the check.
     """
 
     rel0: Array
@@ -89,7 +108,9 @@ class DesignResult(NamedTuple):
     geometry: RelativeOrbit
     geometry_error: GeometryError
     n_orbits: float
+    check_orbits: float
     iterations: int
+    improved: bool
     seconds: float
 
 
@@ -97,7 +118,7 @@ def _wrap(x):
     return jnp.arctan2(jnp.sin(x), jnp.cos(x))
 
 
-def geometry_error(fitted, geometry: RelativeOrbit) -> GeometryError:
+def geometry_error(fitted, geometry: RelativeOrbit, shear: ArrayLike = 0.0) -> GeometryError:
     """Compare a `FittedGeometry` with the requested `RelativeOrbit` (see
     `GeometryError`)."""
     g = geometry
@@ -113,35 +134,33 @@ def geometry_error(fitted, geometry: RelativeOrbit) -> GeometryError:
         amp = jnp.maximum(amp, rel)
     cross = jnp.where(g.cross_amplitude > 0, jnp.abs(_wrap(fitted.z_phase - g.cross_phase)), 0.0)
     in_plane = jnp.where(g.radial_amplitude > 0, jnp.abs(_wrap(fitted.x_phase - g.phase)), 0.0)
-    return GeometryError(amp, cross, in_plane)
+    return GeometryError(amp, cross, in_plane, jnp.asarray(shear))
 
 
 @eqx.filter_jit
-def _drift_and_jacobian(p, leader0, rel_guess, ts, vel_scale, body, rtol):
+def _drift_and_jacobian(p, leader0, rel_guess, ts, vel_scale, projectors, bases, body, rtol):
     """`Drift` of the followers for velocity corrections `p` (N, 3), and the
     derivatives (3, N) of their along-track drifts with respect to each follower's own
     corrections.
 
     Forward mode: the followers' drifts are independent, so one tangent per velocity
     component, applied to all followers at once, gives every follower's gradient; three
-    JVPs cost about as much as one reverse pass and compile in half the time. The fit
-    uses the leader's angles, which do not depend on `p`."""
+    JVPs cost about as much as one reverse pass and compile in half the time. The fit's
+    projectors depend only on the leader and the times, not on `p`."""
 
     def relative(q):
         rel0 = rel_guess.at[:, 3:].add(vel_scale * q)
         traj = propagate(
             leader0, rel0, ts, body=body, rtol=rtol, step_to_outputs=False, adjoint="forward"
         )
-        return traj.relative, traj.leader
+        return traj.relative
 
     tangents = jnp.broadcast_to(jnp.eye(3)[:, None, :], (3,) + p.shape).astype(p.dtype)
-    jvp = jax.vmap(lambda t: jax.jvp(relative, (p,), (t,), has_aux=True), out_axes=(None, 0, None))
-    rel, d_rel, leader = jvp(tangents)
+    jvp = jax.vmap(lambda t: jax.jvp(relative, (p,), (t,)), out_axes=(None, 0))
+    rel, d_rel = jvp(tangents)
     # The fit is linear in the samples, so the drift's derivative is the fit of theirs.
-    u = leader[:, 5] - leader[0, 5]
-    projector, basis = drift_projector(u), drift_basis(u)
-    jac = 2 * jnp.pi * jnp.einsum("t,ktn->kn", projector[1], d_rel[..., 1])
-    return drift_from_projector(projector, basis, rel), jac
+    jac = jnp.einsum("t,ktn->kn", along_track_rows(projectors), d_rel[..., 1])
+    return drift_from_projector(projectors, bases, rel), jac
 
 
 _OPTIMIZER = optax.lbfgs(learning_rate=1.0, scale_init_precond=False, linesearch=None)
@@ -152,7 +171,7 @@ def _worst(d: Drift) -> float:
     return float(jnp.max(jnp.abs(d.along_track)))
 
 
-def _check_design_args(n_orbits, samples_per_orbit, max_iterations):
+def _check_design_args(n_orbits, samples_per_orbit, max_iterations, check_factor):
     n_orbits_arr = np.asarray(n_orbits, dtype=float)
     if n_orbits_arr.ndim != 0 or not np.isfinite(n_orbits_arr) or n_orbits_arr < 2:
         raise ValueError(
@@ -162,6 +181,42 @@ def _check_design_args(n_orbits, samples_per_orbit, max_iterations):
         raise ValueError(f"samples_per_orbit must be an integer >= 10, got {samples_per_orbit!r}")
     if int(max_iterations) != max_iterations or max_iterations < 0:
         raise ValueError(f"max_iterations must be a non-negative integer, got {max_iterations!r}")
+    factor = np.asarray(check_factor, dtype=float)
+    if factor.ndim != 0 or not np.isfinite(factor) or factor < 1:
+        raise ValueError(f"check_factor must be a finite number >= 1, got {check_factor!r}")
+
+
+@eqx.filter_jit
+def _mean_rates(leader0, body):
+    a, e, inc, raan, argp, nu = leader_elements(leader0, body)
+    mean = osculating_to_mean((a, e, inc, raan, argp, true_to_mean_anomaly(nu, e)), body)
+    return j2_secular_rates(mean[0], mean[1], mean[2], body)[2], mean[1]
+
+
+def _anomalistic_period(leader0, body):
+    m_dot, e_mean = _mean_rates(leader0, body)
+    return 2 * np.pi / float(m_dot), float(e_mean)
+
+
+@eqx.filter_jit
+def _split(d_check, n_f):
+    """Guess (first n_f) and design (rest) parts of the check's `Drift`, and the design
+    kept only where it beats the guess."""
+    before = jax.tree_util.tree_map(lambda x: x[:n_f] if jnp.ndim(x) else x, d_check)
+    after = jax.tree_util.tree_map(lambda x: x[n_f:] if jnp.ndim(x) else x, d_check)
+    better = jnp.abs(after.along_track) <= jnp.abs(before.along_track)
+
+    def pick(b, a):
+        if not jnp.ndim(a):
+            return a
+        return jnp.where(jnp.reshape(better, better.shape + (1,) * (jnp.ndim(a) - 1)), a, b)
+
+    return before, jax.tree_util.tree_map(pick, before, after), better
+
+
+def _grid(n_orbits, per_orbit, period, dtype):
+    n = int(round(n_orbits * per_orbit))
+    return jnp.linspace(0.0, n * period / per_orbit, n + 1, dtype=dtype)
 
 
 def design_bounded(
@@ -172,9 +227,10 @@ def design_bounded(
     body: Body = EARTH,
     guess: str = "mean",
     samples_per_orbit: int = 30,
-    rtol: float = 1e-8,
+    rtol: float = 1e-9,
     max_iterations: int = 20,
-    tolerance: float = 1e-7,
+    tolerance: float = 1e-8,
+    check_factor: float = 10,
     progress: bool = False,
 ) -> DesignResult:
     """Initial conditions for a bounded formation in the full nonlinear J2 model.
@@ -184,16 +240,22 @@ def design_bounded(
     - `leader0`: leader state (r, vx, h, raan, inc, theta) at the initial time, `(6,)`.
       The geometry's angle u is the leader's argument of latitude from this time.
     - `geometry`: a `RelativeOrbit` (e.g. `pco`, `evenly_phased_pco`, `formation`); a
-      batched spec designs all its followers in one call.
-    - `n_orbits`: horizon over which the along-track drift is fitted and minimized.
+      batched spec designs all its followers in one call. A geometry that cannot be
+      produced (larger than 5 % of the orbit, or reaching the surface) raises
+      `ValueError` before any solve.
+    - `n_orbits`: horizon over which the along-track drift is measured and minimized,
+      in-plane (anomalistic) orbits of the leader.
     - `body`: central body.
     - `guess`: analytical starting point, `"mean"` (J2-invariant mean elements,
       default), `"ss"` (Schweighart-Sedwick) or `"hcw"`.
     - `samples_per_orbit`, `rtol`: output grid and solver tolerance of the propagations
-      in the loop. The defaults resolve the drift to ~1e-5 m/orbit at 1 km (measured
-      against rtol = 1e-12 on the output times).
+      in the loop (more samples are taken where the leader's eccentricity needs more
+      in-plane harmonics).
     - `max_iterations`: L-BFGS iterations at most; `tolerance`: stop when every
-      follower's |along-track drift| is below this, km per orbit (1e-7 = 0.1 mm/orbit).
+      follower's |along-track drift| is below this, km per orbit (1e-8 = 0.01 mm/orbit).
+    - `check_factor`: the design and the guess are then propagated over this many times
+      the horizon at the default tolerances and measured again (`drift_before`,
+      `drift_after`); the better of the two is returned for each follower.
     - `progress`: print the drift at each iteration.
 
     **Returns:** a `DesignResult`; `drift_after.cross_track` is the drift that an
@@ -202,23 +264,25 @@ def design_bounded(
     start = time.perf_counter()
     if guess not in _METHODS:
         raise ValueError(f"guess must be one of {_METHODS}, got {guess!r}")
-    _check_design_args(n_orbits, samples_per_orbit, max_iterations)
+    _check_design_args(n_orbits, samples_per_orbit, max_iterations, check_factor)
     rel_guess = initial_conditions(leader0, geometry, guess, body)
     single = rel_guess.ndim == 1
     rel_guess2 = rel_guess[None] if single else rel_guess
     leader0 = jnp.asarray(leader0, dtype=rel_guess.dtype)
 
-    a = leader_elements(leader0, body)[0]
-    n = jnp.sqrt(body.mu / a**3)
-    period = 2 * np.pi / float(n)
-    n_samples = int(round(float(n_orbits) * samples_per_orbit)) + 1
-    ts = jnp.linspace(0.0, float(n_orbits) * period, n_samples, dtype=rel_guess.dtype)
+    period, e_mean = _anomalistic_period(leader0, body)
+    harmonics = in_plane_harmonics(e_mean)
+    per_orbit = max(int(samples_per_orbit), 4 * harmonics + 8)
+    ts = _grid(float(n_orbits), per_orbit, period, rel_guess.dtype)
+    phases = drift_phases(ts, leader0, body, harmonics)
+    projectors, bases = drift_projector(phases), drift_basis(phases)
 
     # A unit parameter is a velocity change that moves the along-track drift by about
     # 1 mm/orbit (6 pi a dv/v per orbit from the semi-major axis), so the problem is
     # well scaled and L-BFGS can start from the plain gradient step.
+    n = 2 * np.pi / period
     vel_scale = _DRIFT_SCALE * n / (6 * np.pi)
-    kernel_args = (leader0, rel_guess2, ts, vel_scale, body)
+    kernel_args = (leader0, rel_guess2, ts, vel_scale, projectors, bases, body)
 
     def evaluate(p):
         drift_now, jac = _drift_and_jacobian(p, *kernel_args, float(rtol))
@@ -227,10 +291,9 @@ def design_bounded(
 
     p = jnp.zeros((rel_guess2.shape[0], 3), dtype=rel_guess.dtype)
     state = _OPTIMIZER.init(p)
-    drift_before, value, grad = evaluate(p)
-    drift_after = drift_before
+    drift_loop, value, grad = evaluate(p)
     iterations = 0
-    while iterations < max_iterations and _worst(drift_after) > tolerance:
+    while iterations < max_iterations and _worst(drift_loop) > tolerance:
         updates, state = _lbfgs_update(grad, state, p)
         # Backtracking on the L-BFGS step, outside jit so the compiled kernel is shared
         # by every design of the same shapes.
@@ -241,30 +304,46 @@ def design_bounded(
             updates = jax.tree_util.tree_map(lambda x: 0.5 * x, updates)
         else:
             break
-        p, drift_after, value, grad = p + updates, drift_new, value_new, grad_new
+        p, drift_loop, value, grad = p + updates, drift_new, value_new, grad_new
         iterations += 1
         if progress:
             print(
                 f"  iteration {iterations}: worst along-track drift "
-                f"{_worst(drift_after) * 1e3:.2e} m/orbit"
+                f"{_worst(drift_loop) * 1e3:.2e} m/orbit"
             )
+    rel_opt = rel_guess2.at[:, 3:].add(vel_scale * p)
 
-    rel_best = rel_guess2.at[:, 3:].add(vel_scale * p)
+    # The check: guess and design together, over a long horizon, default tolerances.
+    check_orbits = float(check_factor) * float(n_orbits)
+    ts_check = _grid(check_orbits, per_orbit, period, rel_guess.dtype)
+    traj = propagate(leader0, jnp.concatenate([rel_guess2, rel_opt]), ts_check, body=body)
+    d_check = trajectory_drift(traj, body, harmonics=harmonics)
+    n_f = rel_guess2.shape[0]
+    before, after, better = _split(d_check, n_f)
+    improved = bool(jnp.all(better))
+    if progress and not improved:
+        print(
+            "  the optimized conditions do not beat the guess over the check horizon "
+            "for every follower: keeping the guess there"
+        )
+    rel_best = jnp.where(better[:, None], rel_opt, rel_guess2)
     if single:
         rel_best = rel_best[0]
-        drift_before = jax.tree_util.tree_map(lambda x: x[0], drift_before)
-        drift_after = jax.tree_util.tree_map(lambda x: x[0], drift_after)
-    err = geometry_error(drift_after.geometry, geometry)
+        before = jax.tree_util.tree_map(lambda x: x[0] if jnp.ndim(x) else x, before)
+        after = jax.tree_util.tree_map(lambda x: x[0] if jnp.ndim(x) else x, after)
+    err = geometry_error(after.geometry, geometry, after.shear_per_orbit)
     return DesignResult(
         rel0=rel_best,
         rel0_guess=rel_guess,
         guess=guess,
-        drift_before=drift_before,
-        drift_after=drift_after,
+        drift_before=before,
+        drift_after=after,
         geometry=geometry,
         geometry_error=err,
         n_orbits=float(n_orbits),
+        check_orbits=check_orbits,
         iterations=iterations,
+        improved=improved,
         seconds=time.perf_counter() - start,
     )
 

@@ -48,6 +48,7 @@ sample times, so a design loop computes the projector once (`drift_projector`).
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
@@ -124,13 +125,14 @@ class DriftPhases(NamedTuple):
 def in_plane_harmonics(e: float) -> int:
     """Number of in-plane harmonics for a leader of eccentricity `e`: 3 for near-circular
     orbits, more as e grows (the Fourier series of an eccentric orbit in time decays
-    like exp(-k (ln((1 + eta)/e) - eta)), eta = sqrt(1 - e^2); enough terms for 1e-6)."""
+    like exp(-k (ln((1 + eta)/e) - eta)), eta = sqrt(1 - e^2); enough terms for 1e-4,
+    at most 24)."""
     e = float(e)
     if e < 0.05:
         return 3
     eta = np.sqrt(1 - e * e)
     decay = np.log((1 + eta) / e) - eta
-    return int(min(40, max(3, np.ceil(np.log(1e6) / decay))))
+    return int(min(24, max(3, np.ceil(np.log(1e4) / decay))))
 
 
 def drift_phases(
@@ -141,16 +143,24 @@ def drift_phases(
 ) -> DriftPhases:
     """The leader's in-plane and draconitic phases at times `ts` (s), from its mean
     elements at `ts[0]` (`leader0`, the leader state at that time). Concrete inputs."""
+    ts = jnp.asarray(ts)
+    phi, psi, tau, shear, e_mean, split_angle = _phases(ts, jnp.asarray(leader0, ts.dtype), body)
+    if harmonics is None:
+        harmonics = in_plane_harmonics(float(e_mean))
+    split = bool(float(split_angle) > _MIN_PHASE_SPLIT)
+    return DriftPhases(phi, psi, tau, shear, int(harmonics), split)
+
+
+@eqx.filter_jit
+def _phases(ts, leader0, body):
     from ._elements import leader_elements
     from ._mean_elements import j2_secular_rates, osculating_to_mean, true_to_mean_anomaly
 
-    ts = jnp.asarray(ts)
-    leader0 = jnp.asarray(leader0, dtype=ts.dtype)
     a, e, inc, raan, argp, nu = leader_elements(leader0, body)
     am, em, im, raan_m, argp_m, m_m = osculating_to_mean(
         (a, e, inc, raan, argp, true_to_mean_anomaly(nu, e)), body
     )
-    raan_dot, argp_dot, m_dot = j2_secular_rates(am, em, im, body)
+    _, argp_dot, m_dot = j2_secular_rates(am, em, im, body)
     # Mean minus osculating argument of latitude at t0; the node's own shift moves the
     # in-plane origin by cos i of it (regular at i = 0 and 180 deg, where only the
     # combination is defined).
@@ -161,10 +171,7 @@ def drift_phases(
     psi = phi0 + (m_dot + argp_dot) * dt
     tau = m_dot * dt / (2 * jnp.pi)
     shear = 2 * jnp.pi * argp_dot / m_dot
-    if harmonics is None:
-        harmonics = in_plane_harmonics(float(em))
-    split = bool(abs(float(argp_dot)) * float(dt[-1]) > _MIN_PHASE_SPLIT)
-    return DriftPhases(phi, psi, tau, shear, int(harmonics), split)
+    return phi, psi, tau, shear, em, jnp.abs(argp_dot) * dt[-1]
 
 
 def _harmonics(angle, kmax, kmin=1):
@@ -302,9 +309,12 @@ def drift(
             f"(K = {phases.harmonics} in-plane harmonics), got {n_orbits:.3g} orbits and "
             f"{per_orbit:.3g} samples per orbit"
         )
-    return drift_from_projector(
-        drift_projector(phases), drift_basis(phases), rel, phases.shear
-    )
+    return _fit(phases, rel)
+
+
+@eqx.filter_jit
+def _fit(phases, rel):
+    return drift_from_projector(drift_projector(phases), drift_basis(phases), rel, phases.shear)
 
 
 def trajectory_drift(traj, body: Body = EARTH, *, harmonics: int | None = None) -> Drift:

@@ -11,6 +11,7 @@ mean-element ones by centimetres; `design_bounded` removes what is left.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
@@ -27,6 +28,10 @@ from ._mean_elements import (
 from ._reference_models import schweighart_sedwick_constants
 from ._relative import relative_from_eci
 
+# Largest separation, as a fraction of the leader's semi-major axis, for which a
+# relative orbit of this kind (first order in rho / a) is still what the request means.
+_MAX_SIZE_FRACTION = 0.05
+
 
 def _check(leader0, geometry, body):
     if not isinstance(geometry, RelativeOrbit):
@@ -34,7 +39,56 @@ def _check(leader0, geometry, body):
     leader0 = jnp.asarray(leader0)
     if leader0.shape != (6,):
         raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
-    return check_leader(leader0, body, "leader0")
+    leader0 = check_leader(leader0, body, "leader0")
+    check_geometry(leader0, geometry, body)
+    return leader0
+
+
+def check_geometry(leader0, geometry: RelativeOrbit, body: Body = EARTH) -> None:
+    """Raise `ValueError` where the requested relative orbit cannot be produced around
+    this leader: a size not small compared with the orbit (its largest separation,
+    2 A + |y_c| + B, above 5 % of the leader's semi-major axis: the relative-orbit
+    geometry is first order in rho / a), or a follower whose radial excursion reaches
+    the body's surface at the leader's perigee. Runs on concrete values only (under a
+    trace it does nothing)."""
+    values = (
+        leader0,
+        geometry.radial_amplitude,
+        geometry.cross_amplitude,
+        geometry.along_offset,
+        body.mu,
+        body.radius,
+    )
+    if any(isinstance(v, jax.core.Tracer) for v in values):
+        return
+    lead = np.asarray(leader0, dtype=float)
+    r, vx, h = lead[0], lead[1], lead[2]
+    mu, radius = float(body.mu), float(body.radius)
+    p = h * h / mu
+    ecc = np.hypot(p / r - 1.0, vx * h / mu)
+    a = p / (1 - ecc * ecc)
+    amp = np.abs(np.asarray(geometry.radial_amplitude, dtype=float))
+    size = (
+        2 * amp
+        + np.abs(np.asarray(geometry.along_offset, dtype=float))
+        + np.abs(np.asarray(geometry.cross_amplitude, dtype=float))
+    )
+    limit = _MAX_SIZE_FRACTION * a
+    if np.any(size > limit):
+        worst = float(np.max(size))
+        raise ValueError(
+            f"geometry: largest separation {worst:.6g} km is not small compared with the "
+            f"leader's orbit (semi-major axis {a:.6g} km); a bounded relative orbit of "
+            f"this kind is defined to first order in separation / a, so keep it below "
+            f"{100 * _MAX_SIZE_FRACTION:g} % of a ({limit:.6g} km)"
+        )
+    lowest = a * (1 - ecc) - float(np.max(amp, initial=0.0))
+    if lowest <= radius:
+        raise ValueError(
+            f"geometry: the follower's radial excursion ({float(np.max(amp)):.6g} km) "
+            f"below the leader's perigee radius ({a * (1 - ecc):.6g} km) reaches the "
+            f"body's surface (radius {radius:.6g} km)"
+        )
 
 
 def hcw_initial_conditions(
@@ -121,15 +175,100 @@ def j2_invariant_conditions(
     return da.reshape(shape), deta.reshape(shape)
 
 
-def _along_rate(a, e, inc, cos_i_leader, body):
-    raan_dot, argp_dot, m_dot = j2_secular_rates(a, e, inc, body)
+def _along_rate(a, e2, cos_i, cos_i_leader, body):
+    # Mean along-track rate theta_dot + cos(i_leader) raan_dot (J2 secular, first
+    # order), written with e^2 so that it stays differentiable at e = 0.
+    n = jnp.sqrt(body.mu / a**3)
+    eta2 = 1 - e2
+    q = body.j2 * (body.radius / (a * eta2)) ** 2 * n
+    c2 = cos_i**2
+    raan_dot = -1.5 * q * cos_i
+    argp_dot = 0.75 * q * (5 * c2 - 1)
+    m_dot = n + 0.75 * q * jnp.sqrt(eta2) * (3 * c2 - 1)
     return argp_dot + m_dot + cos_i_leader * raan_dot
 
 
-def _to_classical(a, theta, inc, q1, q2, raan):
-    e = jnp.hypot(q1, q2)
-    argp = jnp.arctan2(q2, q1)
-    return a, e, inc, raan, argp, theta - argp
+def _rot3(angle):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    z, o = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+
+
+def _rot1(angle):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    z, o = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack([jnp.stack([o, z, z]), jnp.stack([z, c, -s]), jnp.stack([z, s, c])])
+
+
+def _tilt(wx, wy):
+    """Rotation by the small vector (wx, wy, 0) (Rodrigues), written so that it is
+    smooth at zero: the follower's plane is the leader's turned about its node line by
+    wx and about the in-plane axis 90 deg ahead by wy. This parametrization of the
+    plane difference has no 1/sin i, so equatorial leaders are regular."""
+    t2 = wx**2 + wy**2
+    # sin(t)/t and (1 - cos t)/t^2 by their series (t <= ~0.05 here).
+    s1 = 1 - t2 / 6 + t2**2 / 120
+    s2 = 0.5 - t2 / 24 + t2**2 / 720
+    z = jnp.zeros_like(wx)
+    k = jnp.stack([jnp.stack([z, z, wy]), jnp.stack([z, z, -wx]), jnp.stack([-wy, wx, z])])
+    return jnp.eye(3, dtype=wx.dtype) + s1 * k + s2 * (k @ k)
+
+
+def _kepler_plane(a, q1, q2, lam, iterations=16):
+    """In-plane position (X, Y) of a Keplerian orbit with eccentricity vector (q1, q2)
+    and mean argument of latitude `lam`, in nonsingular (equinoctial-like) form: no
+    division by e, so circular orbits are regular."""
+
+    def newton(_, f):
+        return f - (f + q2 * jnp.cos(f) - q1 * jnp.sin(f) - lam) / (
+            1 - q2 * jnp.sin(f) - q1 * jnp.cos(f)
+        )
+
+    f = jax.lax.fori_loop(0, iterations, newton, lam)
+    beta = 1 / (1 + jnp.sqrt(1 - q1**2 - q2**2))
+    cf, sf = jnp.cos(f), jnp.sin(f)
+    x = a * ((1 - q2**2 * beta) * cf + q1 * q2 * beta * sf - q1)
+    y = a * ((1 - q1**2 * beta) * sf + q1 * q2 * beta * cf - q2)
+    return x, y
+
+
+_GEOMETRY_SAMPLES = 64
+
+
+def _mean_geometry(p, lead, body):
+    """First harmonics (x_c, x_s, z_c, z_s) and the mean of y over one orbit, km, of the
+    relative motion between the leader's mean Keplerian orbit and a follower's, both
+    advancing in mean argument of latitude together (their mean along-track rates are
+    matched). `p` = (dq1, dq2, wx, wy, dlam) are the follower's differences; its mean
+    semi-major axis comes from the rate condition."""
+    am, q1, q2, r_l, lam0, c0, cos_i = lead
+    dq1, dq2, wx, wy, dlam = p
+    r_f = r_l @ _tilt(wx, wy)
+    q1f, q2f = q1 + dq1, q2 + dq2
+    e2f = q1f**2 + q2f**2
+    cos_if = r_f[2, 2]
+    target = _along_rate(am, q1**2 + q2**2, cos_i, cos_i, body)
+    a_f = am
+    for _ in range(3):
+        val, slope = jax.jvp(
+            lambda a_: _along_rate(a_, e2f, cos_if, cos_i, body), (a_f,), (jnp.ones_like(a_f),)
+        )
+        a_f = a_f - (val - target) / slope
+    lam = lam0 + 2 * jnp.pi * jnp.arange(_GEOMETRY_SAMPLES) / _GEOMETRY_SAMPLES
+    xl, yl = _kepler_plane(am, q1, q2, lam)
+    xf, yf = _kepler_plane(a_f, q1f, q2f, lam + dlam)
+    pos_l = r_l[:, :2] @ jnp.stack([xl, yl])  # (3, S)
+    pos_f = r_f[:, :2] @ jnp.stack([xf, yf])
+    x_hat = pos_l / jnp.linalg.norm(pos_l, axis=0)
+    z_hat = jnp.broadcast_to(r_l[:, 2:3], x_hat.shape)
+    y_hat = jnp.cross(z_hat, x_hat, axis=0)
+    d = pos_f - pos_l
+    x, y, z = (jnp.sum(d * b, axis=0) for b in (x_hat, y_hat, z_hat))
+    u = lam - c0
+    cu, su = jnp.cos(u), jnp.sin(u)
+    two = 2.0 / _GEOMETRY_SAMPLES
+    out = jnp.stack([two * x @ cu, two * x @ su, two * z @ cu, two * z @ su, jnp.mean(y)])
+    return out, a_f
 
 
 def mean_element_initial_conditions(
@@ -137,21 +276,25 @@ def mean_element_initial_conditions(
     geometry: RelativeOrbit,
     body: Body = EARTH,
     *,
-    newton_iterations: int = 3,
+    newton_iterations: int = 4,
 ) -> Float[Array, "*N 6"]:
-    """J2-invariant initial conditions from mean elements (Schaub & Alfriend 2001).
+    """J2-invariant initial conditions from mean elements (after Schaub & Alfriend 2001),
+    with the geometry imposed in the mean sense.
 
-    The leader's osculating elements are mapped to mean ones; the geometry gives the
-    follower's mean element differences through the near-circular relative-orbit
-    relations (x = da - a (dq1 cos th + dq2 sin th), y = a (dth + cos i dOmega) +
-    2 a (dq1 sin th - dq2 cos th), z = a (di sin th - sin i dOmega cos th)), and the
-    follower's mean semi-major axis is solved (Newton, nonlinear in the differences) so
-    that its mean along-track rate theta_dot + cos i Omega_dot equals the leader's; to
-    first order this is `j2_invariant_delta_a_circular`. Leader and follower mean
-    elements are then both mapped to osculating ones and the relative state is their
-    difference, so the map's own error largely cancels.
-
-    Meant for near-circular leaders (the relative-orbit relations are first order in e).
+    The leader's osculating elements are mapped to Brouwer mean ones. The follower's
+    mean orbit differs from the leader's by an eccentricity-vector difference, a small
+    tilt of its plane (a rotation about the leader's node line and about the in-plane
+    axis 90 deg ahead: no 1/sin i, so equatorial and retrograde leaders are regular) and
+    an along-track offset; its mean semi-major axis makes its mean along-track rate
+    theta_dot + cos i raan_dot equal to the leader's (first order:
+    `j2_invariant_delta_a_circular`). The near-circular relative-orbit relations give a
+    first guess of the differences; Newton's method (`newton_iterations`) then solves
+    them so that the mean relative motion (both mean orbits Keplerian, advancing
+    together) has exactly the requested first harmonics of x and z and mean of y over
+    an orbit, which takes up the terms of first order in e (~10 % of the in-plane size
+    at low inclination and e ~ 0.01) and of second order in the separation. Leader and
+    follower mean elements are then both mapped to osculating ones and the relative
+    state is their difference, so the map's own error largely cancels.
     """
     leader0 = _check(leader0, geometry, body)
     if int(newton_iterations) != newton_iterations or newton_iterations < 0:
@@ -167,29 +310,77 @@ def _mean_ic(leader0, geometry, body, newton_iterations):
     osc = (a, e, inc, raan, argp, true_to_mean_anomaly(nu, e))
     am, em, im, raan_m, argp_m, m_m = osculating_to_mean(osc, body)
     q1, q2 = em * jnp.cos(argp_m), em * jnp.sin(argp_m)
-    th_m = argp_m + m_m
-    # u is measured from the start: phases relative to the leader's argument of latitude.
-    th0 = leader0[5]
-    g = geometry
-    d_q1 = -g.radial_amplitude * jnp.sin(g.phase - th0) / am
-    d_q2 = -g.radial_amplitude * jnp.cos(g.phase - th0) / am
-    d_inc = g.cross_amplitude * jnp.cos(g.cross_phase - th0) / am
-    d_raan = -g.cross_amplitude * jnp.sin(g.cross_phase - th0) / (am * jnp.sin(im))
-    d_th = g.along_offset / am - jnp.cos(im) * d_raan
-    e_f = jnp.hypot(q1 + d_q1, q2 + d_q2)
-    target = _along_rate(am, em, im, jnp.cos(im), body)
-    a_f = am + j2_invariant_delta_a_circular(am, im, d_inc, body)
-    rate = jax.grad(lambda a_: _along_rate(a_, e_f, im + d_inc, jnp.cos(im), body).sum())
-    for _ in range(newton_iterations):
-        a_f = a_f - (_along_rate(a_f, e_f, im + d_inc, jnp.cos(im), body) - target) / rate(a_f)
+    lam0 = argp_m + m_m
+    r_l = _rot3(raan_m) @ _rot1(im)
+    cos_i = jnp.cos(im)
+    # Phases are measured from the leader's osculating argument of latitude at the
+    # start (as `drift` reports them); the node's own mean-osculating shift moves the
+    # in-plane origin by cos i of it.
+    c0 = leader0[5] - jnp.cos(inc) * (raan_m - raan)
+    lead = (am, q1, q2, r_l, lam0, c0, cos_i)
 
+    g = geometry
+    shape = jnp.shape(g.radial_amplitude)
+    fields = [
+        jnp.ravel(jnp.broadcast_to(x, shape))
+        for x in (g.radial_amplitude, g.phase, g.cross_amplitude, g.cross_phase, g.along_offset)
+    ]
+
+    def one(amp, al, b, be, yc):
+        p0 = jnp.stack(
+            [
+                -amp * jnp.sin(al - c0) / am,
+                -amp * jnp.cos(al - c0) / am,
+                b * jnp.cos(be - c0) / am,
+                -b * jnp.sin(be - c0) / am,
+                yc / am,
+            ]
+        )
+        # x = A sin(u + alpha), z = B sin(u + beta) as cos/sin coefficients, and y_c.
+        want = jnp.stack(
+            [amp * jnp.sin(al), amp * jnp.cos(al), b * jnp.sin(be), b * jnp.cos(be), yc]
+        )
+
+        def resid(p):
+            return _mean_geometry(p, lead, body)[0] - want
+
+        def newton(_, p):
+            return p - jnp.linalg.solve(jax.jacfwd(resid)(p), resid(p))
+
+        p = jax.lax.fori_loop(0, newton_iterations, newton, p0)
+        # Keep the linear guess where Newton did not land (it should not happen in the
+        # geometries `_check` admits, but never return NaN).
+        ok = jnp.all(jnp.isfinite(p)) & (jnp.max(jnp.abs(resid(p))) <= jnp.max(jnp.abs(resid(p0))))
+        p = jnp.where(ok, p, p0)
+        a_f = _mean_geometry(p, lead, body)[1]
+        return _follower_mean_elements(p, a_f, lead)
+
+    follower = jax.vmap(one)(*fields)
     leader_mean = (am, em, im, raan_m, argp_m, m_m)
-    follower_mean = _to_classical(
-        a_f, th_m + d_th, im + d_inc, q1 + d_q1, q2 + d_q2, raan_m + d_raan
-    )
-    r_l, v_l = _eci_from_mean(leader_mean, body)
-    r_f, v_f = _eci_from_mean(follower_mean, body)
-    return relative_from_eci(r_l, v_l, r_f, v_f, body)
+    r_l0, v_l0 = _eci_from_mean(leader_mean, body)
+    r_f0, v_f0 = _eci_from_mean(follower, body)
+    rel = relative_from_eci(r_l0, v_l0, r_f0, v_f0, body)
+    return rel.reshape(shape + (6,))
+
+
+def _follower_mean_elements(p, a_f, lead):
+    """Classical mean elements of the follower described by `p` (see `_mean_geometry`).
+    Its node and perigee are read from its frame with atan2, so a follower in the
+    equatorial plane gets some node and an argument of perigee consistent with it."""
+    am, q1, q2, r_l, lam0, c0, cos_i = lead
+    dq1, dq2, wx, wy, dlam = p
+    r_f = r_l @ _tilt(wx, wy)
+    h = r_f[:, 2]
+    inc_f = jnp.arctan2(jnp.hypot(h[0], h[1]), h[2])
+    raan_f = jnp.arctan2(h[0], -h[1])
+    node = jnp.stack([jnp.cos(raan_f), jnp.sin(raan_f), jnp.zeros_like(raan_f)])
+    # Angle from the follower's node to its frame's first axis, in its plane.
+    kappa = jnp.arctan2(r_f[:, 0] @ jnp.cross(h, node), r_f[:, 0] @ node)
+    q1f, q2f = q1 + dq1, q2 + dq2
+    e_f = jnp.hypot(q1f, q2f)
+    w_frame = jnp.arctan2(q2f, q1f)
+    m_f = lam0 + dlam - w_frame
+    return a_f, e_f, inc_f, raan_f, w_frame + kappa, m_f
 
 
 def _eci_from_mean(mean, body):

@@ -100,17 +100,24 @@ def _short_period_map(elements, gamma2):
     d2 = (e + de) * jnp.cos(m) - e_dm * jnp.sin(m)
     m_new = jnp.arctan2(d1, d2)
     e_new = jnp.hypot(d1, d2)
-    s_half = jnp.sin(inc / 2)
-    d3 = (s_half + jnp.cos(inc / 2) * di / 2) * jnp.sin(raan) + s_half * draan * jnp.cos(raan)
-    d4 = (s_half + jnp.cos(inc / 2) * di / 2) * jnp.cos(raan) - s_half * draan * jnp.sin(raan)
+    # Prograde: sin(i/2) e^{i raan} is regular at i = 0 and the mean longitude
+    # M + argp + raan is the defined angle. Retrograde: cos(i/2) e^{i raan} is regular at
+    # i = 180 deg, where only M + argp - raan is defined. (Using the prograde form near
+    # 180 deg puts the node correction in quadrature with sin(i/2) ~ 1 and loses i.)
+    retro = jnp.cos(inc) < 0
+    half = jnp.where(retro, jnp.cos(inc / 2), jnp.sin(inc / 2))
+    d_half = jnp.where(retro, -jnp.sin(inc / 2), jnp.cos(inc / 2)) * di / 2
+    d3 = (half + d_half) * jnp.sin(raan) + half * draan * jnp.cos(raan)
+    d4 = (half + d_half) * jnp.cos(raan) - half * draan * jnp.sin(raan)
     raan_new = jnp.arctan2(d3, d4)
-    inc_new = 2 * jnp.arcsin(jnp.clip(jnp.hypot(d3, d4), 0.0, 1.0))
-    lam_new = m + argp + raan + dlam
-    argp_new = lam_new - m_new - raan_new
+    size = jnp.clip(jnp.hypot(d3, d4), 0.0, 1.0)
+    inc_new = jnp.where(retro, 2 * jnp.arccos(size), 2 * jnp.arcsin(size))
+    sign = jnp.where(retro, -1.0, 1.0)
+    lam_new = m + argp + sign * raan + dlam + (sign - 1) * draan
     # Keep the node and perigee near their inputs (atan2 wraps them).
     raan_new = raan + jnp.arctan2(jnp.sin(raan_new - raan), jnp.cos(raan_new - raan))
     m_new = m + jnp.arctan2(jnp.sin(m_new - m), jnp.cos(m_new - m))
-    argp_new = lam_new - m_new - raan_new
+    argp_new = lam_new - m_new - sign * raan_new
     return a + da, e_new, inc_new, raan_new, argp_new, m_new
 
 

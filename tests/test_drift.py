@@ -22,7 +22,9 @@ def mean_rates(leader0):
     n = np.sqrt(ref.MU / am**3)
     p = am * (1 - em**2)
     argp_dot = 0.75 * n * ref.J2 * (ref.RE / p) ** 2 * (5 * np.cos(im) ** 2 - 1)
-    m_dot = n * (1 + 0.75 * ref.J2 * (ref.RE / p) ** 2 * np.sqrt(1 - em**2) * (3 * np.cos(im) ** 2 - 1))
+    m_dot = n * (
+        1 + 0.75 * ref.J2 * (ref.RE / p) ** 2 * np.sqrt(1 - em**2) * (3 * np.cos(im) ** 2 - 1)
+    )
     return m_dot, argp_dot
 
 
@@ -56,7 +58,12 @@ def old_basis_drift(ts, rel, leader0):
 
 @pytest.mark.parametrize(
     "inc_deg, e, rho, n_orbits",
-    [(10.0, 0.02, 20.0, 15), (5.0, 0.02, 20.0, 100), (45.0, 0.0005, 1.0, 15), (97.4, 0.02, 20.0, 30)],
+    [
+        (10.0, 0.02, 20.0, 15),
+        (5.0, 0.02, 20.0, 100),
+        (45.0, 0.0005, 1.0, 15),
+        (97.4, 0.02, 20.0, 30),
+    ],
 )
 def test_turning_ellipse_drift_recovered(inc_deg, e, rho, n_orbits):
     b = 3e-7  # km per orbit
