@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from ._design import design_bounded as design_bounded
     from ._drift import Drift as Drift
     from ._drift import FittedGeometry as FittedGeometry
+    from ._drift import anomalistic_period as anomalistic_period
     from ._drift import drift as drift
     from ._drift import trajectory_drift as trajectory_drift
     from ._dynamics import FormationState as FormationState

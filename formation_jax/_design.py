@@ -41,6 +41,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._body import EARTH, Body
 from ._drift import (
     Drift,
+    _phases,
     along_track_rows,
     drift_basis,
     drift_from_projector,
@@ -49,10 +50,8 @@ from ._drift import (
     in_plane_harmonics,
     trajectory_drift,
 )
-from ._elements import leader_elements
 from ._geometry import RelativeOrbit, pco
 from ._initial_conditions import initial_conditions
-from ._mean_elements import j2_secular_rates, osculating_to_mean, true_to_mean_anomaly
 from ._propagate import propagate
 
 _METHODS = ("mean", "ss", "hcw")
@@ -186,16 +185,10 @@ def _check_design_args(n_orbits, samples_per_orbit, max_iterations, check_factor
         raise ValueError(f"check_factor must be a finite number >= 1, got {check_factor!r}")
 
 
-@eqx.filter_jit
-def _mean_rates(leader0, body):
-    a, e, inc, raan, argp, nu = leader_elements(leader0, body)
-    mean = osculating_to_mean((a, e, inc, raan, argp, true_to_mean_anomaly(nu, e)), body)
-    return j2_secular_rates(mean[0], mean[1], mean[2], body)[2], mean[1]
-
-
 def _anomalistic_period(leader0, body):
-    m_dot, e_mean = _mean_rates(leader0, body)
-    return 2 * np.pi / float(m_dot), float(e_mean)
+    ts = jnp.asarray([0.0, 1.0], dtype=leader0.dtype)
+    tau, e_mean = _phases(ts, leader0, body)[2:5:2]
+    return 1.0 / float(tau[1]), float(e_mean)
 
 
 @eqx.filter_jit

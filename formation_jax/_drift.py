@@ -19,7 +19,7 @@ phi0 = mean minus osculating argument of latitude of the leader at t0 (so that p
 refer to "u since the start" as a user measures it), each in-plane coordinate q in
 (x, y) is fitted with
 
-    q = c + b tau + sum_{k=1..K} (1 + tau)-modulated (cos k phi, sin k phi)
+    q = c + b tau + sum_{k=1..K} (a_k + a'_k tau) cos k phi + (s_k + s'_k tau) sin k phi
                   + sum_{k=1..3} (cos k psi, sin k psi)
 
 (the modulated terms tau cos k phi, tau sin k phi carry the r(f)-weighted along-track
@@ -172,6 +172,19 @@ def _phases(ts, leader0, body):
     tau = m_dot * dt / (2 * jnp.pi)
     shear = 2 * jnp.pi * argp_dot / m_dot
     return phi, psi, tau, shear, em, jnp.abs(argp_dot) * dt[-1]
+
+
+def anomalistic_period(leader0: Float[ArrayLike, "6"], body: Body = EARTH) -> float:
+    """Period of the in-plane relative motion, s: 2 pi / M_dot of the leader's first-order
+    mean orbit (the anomalistic period; under J2 ~1e-3 shorter or longer than the
+    draconitic one). Means of the along-track position over windows of exactly this
+    length are free of the turning in-plane ellipse. Concrete `leader0`, `(6,)`."""
+    leader0 = jnp.asarray(leader0)
+    if leader0.shape != (6,):
+        raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
+    ts = jnp.zeros(2, dtype=jnp.result_type(leader0.dtype, float)).at[1].set(1.0)
+    tau = _phases(ts, leader0.astype(ts.dtype), body)[2]
+    return float(1.0 / tau[1])
 
 
 def _harmonics(angle, kmax, kmin=1):

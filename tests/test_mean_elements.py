@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import reference as ref
 
+import formation_jax as fj
 from formation_jax._mean_elements import (
     j2_secular_rates,
     mean_to_osculating,
@@ -112,3 +113,14 @@ def test_kepler_equation_round_trip():
     np.testing.assert_allclose(nu, numpy_true_anomaly(m, e), atol=1e-12)
     back = np.asarray(true_to_mean_anomaly(jnp.asarray(nu), jnp.asarray(e)))
     np.testing.assert_allclose(np.angle(np.exp(1j * (back - m))), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("inc_deg", [0.05, 179.95, 180.0])
+def test_near_equatorial_round_trip_keeps_the_plane(inc_deg):
+    # Near 180 deg the prograde half-angle form put the node correction in quadrature
+    # with sin(i/2) ~ 1 and clipped i to 180 deg (a 0.05 deg tilt was lost). Mean ->
+    # osculating -> mean must return the inclination to second order in J2.
+    el = (7078.137, 0.001, np.radians(inc_deg), 0.3, 0.5, 1.0)
+    back = fj.osculating_to_mean(fj.mean_to_osculating(el))
+    assert abs(float(back[2]) - el[2]) < 2e-6
+    assert abs(float(back[0]) - el[0]) < 0.05  # J2^2 a: ~25 m in LEO
