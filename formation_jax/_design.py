@@ -274,7 +274,9 @@ def design_bounded(
     # 1 mm/orbit (6 pi a dv/v per orbit from the semi-major axis), so the problem is
     # well scaled and L-BFGS can start from the plain gradient step.
     n = 2 * np.pi / period
-    vel_scale = _DRIFT_SCALE * n / (6 * np.pi)
+    # An array, not a Python float: filter_jit would make a float static and recompile
+    # the kernel for every leader.
+    vel_scale = jnp.asarray(_DRIFT_SCALE * n / (6 * np.pi), dtype=rel_guess.dtype)
     kernel_args = (leader0, rel_guess2, ts, vel_scale, projectors, bases, body)
 
     def evaluate(p):

@@ -187,6 +187,38 @@ def anomalistic_period(leader0: Float[ArrayLike, "6"], body: Body = EARTH) -> fl
     return float(1.0 / tau[1])
 
 
+def refine_phases(phases: DriftPhases, leader: Float[ArrayLike, "T 6"]) -> DriftPhases:
+    """`phases` with the draconitic rate measured from the leader's own trajectory
+    (states at the same times): the mean slope of its argument of latitude theta (the
+    cross-track oscillation runs with theta, measured from the node, which leader and
+    follower share), fitted with the in-plane harmonics its eccentricity and J2 put into
+    it. The first-order mean elements give the rate to ~J2^2 (at i = 0 a ~1e-5 error,
+    ~0.06 m/orbit of spurious cross-track drift per km); the measured one is far better.
+    The in-plane rate follows as the measured one minus the perigee rate (whose own
+    error, ~J2 of argp_dot, is negligible)."""
+    return _refine(phases, jnp.asarray(leader))
+
+
+@eqx.filter_jit
+def _refine(phases, leader):
+    theta = jnp.unwrap(leader[:, 5] - leader[0, 5])
+    in_plane, _ = drift_basis(phases)
+    # Slope per unit tau, rad: 2 pi u_dot / M_dot_assumed.
+    ratio = (_projector(in_plane, phases.tau) @ theta)[1] / (2 * jnp.pi)
+    argp_ratio = phases.shear / (2 * jnp.pi)  # argp_dot / M_dot_assumed
+    scale = ratio - argp_ratio  # M_dot_new / M_dot_assumed
+    tau = phases.tau * scale
+    phi0 = phases.phi[0]
+    return DriftPhases(
+        phi0 + 2 * jnp.pi * tau,
+        phi0 + 2 * jnp.pi * phases.tau * ratio,
+        tau,
+        phases.shear / scale,
+        phases.harmonics,
+        phases.split,
+    )
+
+
 def _harmonics(angle, kmax, kmin=1):
     cols = []
     for k in range(kmin, kmax + 1):
@@ -282,6 +314,7 @@ def drift(
     body: Body = EARTH,
     *,
     harmonics: int | None = None,
+    leader: Float[ArrayLike, "T 6"] | None = None,
 ) -> Drift:
     """Secular drift and first-harmonic geometry of followers over a horizon.
 
@@ -297,6 +330,8 @@ def drift(
     - `body`: central body.
     - `harmonics`: number of in-plane harmonics, by default from the leader's mean
       eccentricity (`in_plane_harmonics`).
+    - `leader`: optionally the leader's states at `ts`, `(T, 6)`: the draconitic rate is
+      then measured from them (`refine_phases`), which sharpens the cross-track drift.
 
     **Returns:** a `Drift` whose fields have shape `(*N)` (km per anomalistic orbit).
     """
@@ -313,6 +348,11 @@ def drift(
     if ts.shape[0] < 3 or not bool(jnp.all(jnp.diff(ts) > 0)):
         raise ValueError("ts must be strictly increasing with at least 3 samples")
     phases = drift_phases(ts, leader0, body, harmonics)
+    if leader is not None:
+        leader = jnp.asarray(leader)
+        if leader.shape != (ts.shape[0], 6):
+            raise ValueError(f"leader must have shape ({ts.shape[0]}, 6), got {leader.shape}")
+        phases = refine_phases(phases, leader)
     n_orbits = float(phases.tau[-1])
     per_orbit = (ts.shape[0] - 1) / max(n_orbits, 1e-12)
     need = 4 * phases.harmonics + 4
@@ -331,6 +371,8 @@ def _fit(phases, rel):
 
 
 def trajectory_drift(traj, body: Body = EARTH, *, harmonics: int | None = None) -> Drift:
-    """`drift` of a `Trajectory` over its whole span (times, relative states and its
-    leader's initial state)."""
-    return drift(traj.ts, traj.relative, traj.leader[0], body, harmonics=harmonics)
+    """`drift` of a `Trajectory` over its whole span (times, relative states, its
+    leader's initial state, and its leader's states for the draconitic rate)."""
+    return drift(
+        traj.ts, traj.relative, traj.leader[0], body, harmonics=harmonics, leader=traj.leader
+    )
