@@ -29,6 +29,7 @@ conditions do not beat the guess there, the guess is returned (`improved` is Fal
 """
 
 import time
+import warnings
 from typing import NamedTuple
 
 import equinox as eqx
@@ -316,10 +317,13 @@ def design_bounded(
     n_f = rel_guess2.shape[0]
     before, after, better = _split(d_check, n_f)
     improved = bool(jnp.all(better))
-    if progress and not improved:
-        print(
-            "  the optimized conditions do not beat the guess over the check horizon "
-            "for every follower: keeping the guess there"
+    if not improved:
+        worse = [int(k) for k in np.flatnonzero(~np.asarray(better))]
+        warnings.warn(
+            f"design_bounded: the optimized conditions do not beat the {guess!r} guess over "
+            f"the {check_orbits:g}-orbit check for follower(s) {worse}; returning the guess "
+            "for them (DesignResult.improved is False)",
+            stacklevel=2,
         )
     rel_best = jnp.where(better[:, None], rel_opt, rel_guess2)
     if single:

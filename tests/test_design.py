@@ -87,9 +87,9 @@ def test_pco_alpha90_meets_target_in_truth(leo, pco90):
 
 def test_low_inclination_eccentric_pco_holds_in_truth():
     # The case the old (biased) objective failed: i = 10 deg, e = 0.01, 3 km PCO. The old
-    # design reported ~1e-7 m/orbit while the truth drifted by about 0.2 m/orbit, and its
-    # mean-element guess was ~10 % too large in-plane. Designed at the defaults (15
-    # orbits), checked over 30 orbits in the truth.
+    # design reported -3e-9 m/orbit while this truth measured +0.069 m/orbit (6.8 m of
+    # excursion over 100 orbits), and its mean-element guess was 4 % off in-plane.
+    # Designed at the defaults (15 orbits), checked over 30 orbits in the truth.
     r, v = leader_rv(500.0, 0.01, 10.0, 30.0, 60.0, 0.0)
     lead = (r, v)
     leader0 = fj.leader_from_eci(jnp.asarray(r), jnp.asarray(v))
