@@ -4,8 +4,11 @@ and J2-invariant mean elements (Schaub & Alfriend 2001).
 All take the leader state (r, vx, h, raan, inc, theta) at the initial time and a
 `RelativeOrbit` (unbatched or with N followers) and return LVLH relative states
 `(*N, 6)`, km and km/s. They are starting points: in the full nonlinear J2 model the
-Hill/CW and Schweighart-Sedwick conditions drift by metres per orbit at 1 km, the
-mean-element ones by centimetres; `design_bounded` removes what is left.
+Hill/CW and Schweighart-Sedwick conditions drift by metres per orbit at 1 km (more
+around an eccentric leader, which they do not model), the mean-element ones by
+millimetres to decimetres per orbit (the first-order mean map's J2^2 error in the mean
+semi-major axis); `design_bounded` removes what is left. Every method first checks that
+the geometry can be produced around the leader (`check_geometry`).
 """
 
 import equinox as eqx
