@@ -27,12 +27,23 @@ if TYPE_CHECKING:
     from ._design import GeometryError as GeometryError
     from ._design import bounded_pco as bounded_pco
     from ._design import design_bounded as design_bounded
+    from ._disturbance import AbstractDisturbance as AbstractDisturbance
+    from ._disturbance import ConstantThrust as ConstantThrust
+    from ._disturbance import DisturbanceFrame as DisturbanceFrame
+    from ._disturbance import Drag as Drag
+    from ._disturbance import ExponentialDensity as ExponentialDensity
+    from ._disturbance import FeedbackThrust as FeedbackThrust
+    from ._disturbance import FormationDisturbance as FormationDisturbance
+    from ._disturbance import PiecewiseExponentialDensity as PiecewiseExponentialDensity
+    from ._disturbance import PiecewiseThrust as PiecewiseThrust
+    from ._disturbance import ZonalHarmonics as ZonalHarmonics
     from ._drift import Drift as Drift
     from ._drift import FittedGeometry as FittedGeometry
     from ._drift import drift as drift
     from ._drift import trajectory_drift as trajectory_drift
     from ._dynamics import FormationState as FormationState
     from ._dynamics import LeaderTerms as LeaderTerms
+    from ._dynamics import disturbed_formation_field as disturbed_formation_field
     from ._dynamics import follower_derivative as follower_derivative
     from ._dynamics import follower_field as follower_field
     from ._dynamics import formation_field as formation_field

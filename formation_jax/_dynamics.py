@@ -162,3 +162,119 @@ def formation_field(t, y: FormationState, args: Body, *, follower_axis: int = 0)
         follower_derivative, in_axes=(follower_axis, None, None), out_axes=follower_axis
     )
     return FormationState(leader_derivative(y.leader, body), batched(y.relative, terms, body))
+
+
+# ------------------------------------------------------------- general perturbations
+# physics.md, "General perturbations": with a leader disturbance a_d (LVLH components)
+#   vx' = h^2/r^3 - gU_x + a_dx,  h' = r (a_dy - gU_y),  w_x = r (a_dz - gU_z) / h,
+#   I' = w_x c(theta),  raan' = w_x s(theta) / s(I),  theta' = h/r^2 - raan' c(I),
+# and each follower's relative acceleration gains C^T a_dj - a_d.
+
+
+class _LeaderKinematics(NamedTuple):
+    derivative: Array  # (6,) d/dt of the leader state
+    w_x: Array
+    c: Array  # (3, 3) ECI <- LVLH
+    r_eci: Array
+    v_eci: Array
+    a_lvlh: Array  # (3,) the leader's disturbance in LVLH
+    leader: Array  # (6,) the leader state itself, for feedback laws
+
+
+def _leader_kinematics(t, leader, body: Body, model) -> _LeaderKinematics:
+    from ._disturbance import DisturbanceFrame  # _disturbance does not import this module
+    from ._frames import lvlh_to_eci_matrix
+
+    r, vx, h, _, inc, theta = leader
+    k = body.k_j2
+    si, ci = jnp.sin(inc), jnp.cos(inc)
+    st, ct = jnp.sin(theta), jnp.cos(theta)
+    c = lvlh_to_eci_matrix(leader[3], inc, theta)
+    zero = jnp.zeros_like(r)
+    r_eci = c[:, 0] * r
+    v_eci = c @ jnp.stack([vx, h / r, zero])
+    if model is None:
+        a = jnp.zeros(3, leader.dtype)
+    else:
+        a = c.T @ model(t, r_eci, v_eci, DisturbanceFrame(c, leader, jnp.zeros(6, leader.dtype)))
+    # Gradient of the J2 potential in LVLH.
+    gu_x = body.mu / r**2 + k / r**4 * (1 - 3 * si**2 * st**2)
+    gu_y = k * si**2 * (2 * st * ct) / r**4
+    gu_z = k * (2 * si * ci) * st / r**4
+    d_vx = h**2 / r**3 - gu_x + a[0]
+    d_h = r * (a[1] - gu_y)
+    w_x = r * (a[2] - gu_z) / h
+    d_inc = w_x * ct
+    # Singular at I = 0 once a disturbance has an out-of-plane part (physics.md).
+    d_raan = w_x * st / si
+    d_theta = h / r**2 - d_raan * ci
+    deriv = jnp.stack([vx, d_vx, d_h, d_raan, d_inc, d_theta])
+    return _LeaderKinematics(deriv, w_x, c, r_eci, v_eci, a, leader)
+
+
+def disturbed_leader_terms(t, leader: Float[ArrayLike, "6"], body: Body, model):
+    """Leader quantities with a disturbance `model` acting on the leader (None: J2 only).
+
+    **Returns:** `(terms, kinematics)`: the `LeaderTerms` with the disturbed frame rates,
+    and the leader's state derivative, ECI state and disturbance (`_LeaderKinematics`).
+    a_x = d/dt w_x contains the time derivative of the disturbance along the
+    trajectory; it is computed exactly by forward-mode AD of w_x along the leader's
+    state derivative.
+    """
+    leader = jnp.asarray(leader)
+    t = jnp.asarray(t, leader.dtype)
+    kin = _leader_kinematics(t, leader, body, model)
+    if model is None:
+        base = leader_terms(leader, body)
+        return base, kin
+
+    def w_x_of(t, leader):
+        return _leader_kinematics(t, leader, body, model).w_x
+
+    _, a_x = jax.jvp(w_x_of, (t, leader), (jnp.ones_like(t), kin.derivative))
+    r, vx, h, _, inc, theta = leader
+    w_z = h / r**2
+    a_z = kin.derivative[2] / r**2 - 2 * h * vx / r**3
+    terms = LeaderTerms(r, vx, h, jnp.sin(inc), jnp.cos(inc), jnp.sin(theta),
+                        jnp.cos(theta), kin.w_x, w_z, a_x, a_z)
+    return terms, kin
+
+
+def disturbed_follower_derivative(t, rel, terms: LeaderTerms, kin: _LeaderKinematics,
+                                  body: Body, model) -> Float[Array, "6"]:
+    """d/dt of ONE follower's LVLH state with the follower's disturbance `model` (None:
+    none) and the leader's (in `kin`)."""
+    from ._disturbance import DisturbanceFrame
+
+    base = follower_derivative(rel, terms, body)
+    if model is None:
+        a_f = jnp.zeros(3, base.dtype)
+    else:
+        rho, drho = rel[:3], rel[3:]
+        w_x, w_z = terms.w_x, terms.w_z
+        # rho' + w x rho with w = (w_x, 0, w_z): the inertial relative velocity in LVLH.
+        v_rel = drho + jnp.stack([-w_z * rho[1], w_z * rho[0] - w_x * rho[2], w_x * rho[1]])
+        r_f = kin.r_eci + kin.c @ rho
+        v_f = kin.v_eci + kin.c @ v_rel
+        a_f = kin.c.T @ model(t, r_f, v_f, DisturbanceFrame(kin.c, kin.leader, rel))
+    return base.at[3:].add(a_f - kin.a_lvlh)
+
+
+def disturbed_formation_field(t, y: FormationState, args, *, follower_axis: int = 0):
+    """diffrax vector field of a leader and N followers under disturbances.
+
+    `args = (body, disturbance)` with `disturbance` a `FormationDisturbance`. The
+    leader's quantities (and the jvp for a_x) are computed once per evaluation; the
+    followers, with their own model parameters when `per_follower`, are vmapped.
+    """
+    import equinox as eqx
+
+    body, dist = args
+    terms, kin = disturbed_leader_terms(t, y.leader, body, dist.leader)
+    axes = dist.follower_axes()
+
+    def one(rel, model):
+        return disturbed_follower_derivative(t, rel, terms, kin, body, model)
+
+    batched = eqx.filter_vmap(one, in_axes=(follower_axis, axes), out_axes=follower_axis)
+    return FormationState(kin.derivative, batched(y.relative, dist.followers))

@@ -5,12 +5,14 @@ from typing import Literal
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._body import EARTH, Body
-from ._dynamics import FormationState, formation_field
+from ._disturbance import check_disturbance
+from ._dynamics import FormationState, disturbed_formation_field, formation_field
 from ._elements import leader_mean_motion
 from ._frames import check_leader
 from ._relative import eci_from_relative
@@ -60,10 +62,14 @@ class Trajectory(eqx.Module):
         """Distance of each follower from the leader, km."""
         return jnp.linalg.norm(self.relative[..., :3], axis=-1)
 
-    def follower_eci(self, body: Body = EARTH):
-        """ECI position (km) and velocity (km/s) of each follower, `(T, *N, 3)` each."""
-        leader = self.leader if self.relative.ndim == 2 else self.leader[:, None, :]
-        return eci_from_relative(leader, self.relative, body)
+    def follower_eci(self, body: Body = EARTH, disturbance=None):
+        """ECI position (km) and velocity (km/s) of each follower, `(T, *N, 3)` each.
+        Pass the `disturbance` given to `propagate`: the frame rate depends on it."""
+        if self.relative.ndim == 2:
+            return eci_from_relative(self.leader, self.relative, body, t=self.ts,
+                                     disturbance=disturbance)
+        return eci_from_relative(self.leader[:, None, :], self.relative, body,
+                                 t=self.ts[:, None], disturbance=disturbance)
 
 
 class _FormationNorm(eqx.Module):
@@ -126,21 +132,32 @@ def _adjoint(adjoint):
 
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
-                     progress_meter, dt0, step_to_outputs):
+                     progress_meter, dt0, step_to_outputs, disturbance=None):
     leader_scale, relative_scale = _error_scales(leader0, rel0, body, rtol, atol)
     controller = step_controller(
         _FormationNorm(leader_scale, relative_scale), ts, step_to_outputs
     )
+    field, args = functools.partial(formation_field, follower_axis=1), body
+    if disturbance is not None:
+        field = functools.partial(disturbed_formation_field, follower_axis=1)
+        args = (body, disturbance)
+        jumps = disturbance.jump_times()
+        if jumps is not None:
+            # Steps end on the jumps of piecewise-constant thrust.
+            controller = diffrax.ClipStepSizeController(
+                getattr(controller, "controller", controller),
+                step_ts=ts if step_to_outputs else None, jump_ts=jumps.astype(ts.dtype),
+            )
     # Followers are stored (6, N) inside the solve: each state component is then
     # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(functools.partial(formation_field, follower_axis=1)),
+        diffrax.ODETerm(field),
         solver,
         t0=ts[0],
         t1=ts[-1],
         dt0=dt0,
         y0=FormationState(leader0, rel0.T),
-        args=body,
+        args=args,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller,
         max_steps=max_steps,
@@ -194,6 +211,7 @@ def propagate(
     progress_meter: diffrax.AbstractProgressMeter | None = None,
     dt0: float | None = None,
     step_to_outputs: bool = True,
+    disturbance=None,
 ) -> Trajectory:
     """Propagate a J2 leader and its followers.
 
@@ -228,6 +246,13 @@ def propagate(
       output carries the controlled accuracy. `False` interpolates between steps
       instead, which is cheaper for output grids much denser than the steps but adds an
       uncontrolled interpolation error (up to a few mm at 50 km near a low perigee).
+    - `disturbance`: extra accelerations (drag, zonal J3..J6, thrust; physics.md,
+      "General perturbations"): a model such as `Drag(...)`, acting on the leader and
+      every follower alike, or a `FormationDisturbance` with the leader's and the
+      followers' models (per-follower parameters batched). Differentiable in the
+      models' array leaves. None (default) is the J2 model. Nonlinear model only.
+      Convert ECI states with the same `disturbance` (`relative_from_eci(...,
+      disturbance=)`), since the LVLH frame's rate depends on it.
 
     **Returns:** a `Trajectory`.
 
@@ -256,6 +281,12 @@ def propagate(
         for x in (leader0, rel, ts)
     )
     solver = diffrax.Dopri8() if solver is None else solver
+    if disturbance is not None:
+        if model != "nonlinear":
+            raise ValueError(f"disturbance is supported with model='nonlinear' only, got {model!r}")
+        traced = isinstance(ts, jax.core.Tracer)
+        span = None if traced else (float(ts[0]), float(ts[-1]))
+        disturbance = check_disturbance(disturbance, rel.shape[0], span)
     if model == "linear":
         from ._linear import _apply_stm, _solve_stm  # _linear imports this module
 
@@ -270,7 +301,7 @@ def propagate(
     ts_out, leader, relative, num_steps, result = _solve_nonlinear(
         leader0, rel, ts, body, float(rtol), float(atol), solver, max_steps,
         _adjoint(adjoint), throw, progress_meter or diffrax.NoProgressMeter(), dt0,
-        bool(step_to_outputs),
+        bool(step_to_outputs), disturbance,
     )
     if single:
         relative = relative[:, 0]

@@ -300,3 +300,145 @@ def relative_truth(r_l, v_l, r_f, v_f, ts, mu=MU, re=RE, j2=J2, rtol=3e-14):
         rl, vl = y[:, :3], y[:, 3:6]
         out.append(relative_lvlh(rl, vl, rl + y[:, 6:9], vl + y[:, 9:12], mu, re, j2))
     return np.stack(out, 1)
+
+
+# ------------------------------------------------------------------------------------
+# General perturbations (issue 9): drag, zonal J3..J6 and LVLH thrust in Cartesian ECI.
+# Written from the textbook formulas, without autodiff, so that it shares no path with
+# formation_jax/_disturbance.py.
+
+EARTH_ROT = 7.292115e-5
+# Vallado (2013) Table 8-4: base altitude km, nominal density kg/m^3; top-band H 268 km.
+VALLADO_H = np.array([0, 25, 30, 40, 50, 60, 70, 80, 90, 100, 110, 120, 130, 140, 150, 180,
+                      200, 250, 300, 350, 400, 450, 500, 600, 700, 800, 900, 1000.0])
+VALLADO_RHO = np.array([1.225, 3.899e-2, 1.774e-2, 3.972e-3, 1.057e-3, 3.206e-4, 8.770e-5,
+                        1.905e-5, 3.396e-6, 5.297e-7, 9.661e-8, 2.438e-8, 8.484e-9, 3.845e-9,
+                        2.070e-9, 5.464e-10, 2.789e-10, 7.248e-11, 2.418e-11, 9.518e-12,
+                        3.725e-12, 1.585e-12, 6.967e-13, 1.454e-13, 3.614e-14, 1.170e-14,
+                        5.245e-15, 3.019e-15])
+EGM2008_J = {3: -2.53241051856772e-6, 4: -1.61989759991697e-6, 5: -2.27753590730836e-7,
+             6: 5.40666576530422e-7}
+
+
+def exponential_density(h, rho0, h0, scale):
+    return rho0 * np.exp(-(h - h0) / scale)
+
+
+def vallado_density(h):
+    """Density continuous in h: ln(rho) linear between the table's base altitudes, the
+    table's top-band scale height above 1000 km."""
+    if h >= VALLADO_H[-1]:
+        return VALLADO_RHO[-1] * np.exp(-(h - VALLADO_H[-1]) / 268.0)
+    return float(np.exp(np.interp(h, VALLADO_H, np.log(VALLADO_RHO))))
+
+
+def drag_accel(r, v, ballistic, density, omega=EARTH_ROT, re=RE):
+    """-1/2 rho B |v_rel| v_rel in km/s^2 (rho kg/m^3, B m^2/kg, v km/s: factor 1e3)."""
+    v_rel = v - np.cross([0.0, 0.0, omega], r)
+    rho = density(np.linalg.norm(r) - re)
+    return -0.5e3 * rho * ballistic * np.linalg.norm(v_rel) * v_rel
+
+
+def _legendre(n, s):
+    """P_n(s) and dP_n/ds for n = 3..6 from their closed forms."""
+    p = {3: (5 * s**3 - 3 * s) / 2,
+         4: (35 * s**4 - 30 * s**2 + 3) / 8,
+         5: (63 * s**5 - 70 * s**3 + 15 * s) / 8,
+         6: (231 * s**6 - 315 * s**4 + 105 * s**2 - 5) / 16}
+    dp = {3: (15 * s**2 - 3) / 2,
+          4: (140 * s**3 - 60 * s) / 8,
+          5: (315 * s**4 - 210 * s**2 + 15) / 8,
+          6: (1386 * s**5 - 1260 * s**3 + 210 * s) / 16}
+    return p[n], dp[n]
+
+
+def zonal_potential(r, js=EGM2008_J, mu=MU, re=RE):
+    """V = -(mu/r) sum_n J_n (Re/r)^n P_n(z/r); the acceleration is +grad V."""
+    rn = np.linalg.norm(r)
+    s = r[2] / rn
+    return -mu / rn * sum(j * (re / rn) ** n * _legendre(n, s)[0] for n, j in js.items())
+
+
+def zonal_accel(r, js=EGM2008_J, mu=MU, re=RE):
+    """grad V by the chain rule: V_n = -mu J_n Re^n r^-(n+1) P_n(s), s = z/r,
+    grad r = r_hat, grad s = (e_z - s r_hat) / r."""
+    rn = np.linalg.norm(r)
+    rh = r / rn
+    s = r[2] / rn
+    grad_s = (np.array([0.0, 0.0, 1.0]) - s * rh) / rn
+    a = np.zeros(3)
+    for n, j in js.items():
+        p, dp = _legendre(n, s)
+        c = -mu * j * re**n
+        a += c * (-(n + 1) * rn ** -(n + 2) * p * rh + rn ** -(n + 1) * dp * grad_s)
+    return a
+
+
+def lvlh_to_eci_vector(r_l, v_l, u):
+    """An LVLH vector (radial, along-track, normal of the leader r_l, v_l) in ECI."""
+    return np.asarray(u) @ lvlh_basis(r_l, v_l)
+
+
+def frame_rate_disturbed(r, v, a_extra, mu=MU, re=RE, j2=J2):
+    """LVLH angular velocity from the leader's total acceleration (J2 + a_extra, ECI)."""
+    a = j2_accel(r, mu, re, j2) + a_extra
+    h = np.linalg.norm(np.cross(r, v), axis=-1)
+    b = lvlh_basis(r, v)
+    rn = np.linalg.norm(r, axis=-1)
+    w_x = rn * np.einsum("...i,...i->...", a, b[..., 2, :]) / h
+    return w_x, h / rn**2
+
+
+def relative_lvlh_disturbed(r_l, v_l, a_extra, r_f, v_f):
+    """As `relative_lvlh`, for one leader state (3,), with the frame rate of a leader that
+    also feels a_extra (3,)."""
+    b = lvlh_basis(r_l, v_l)
+    w_x, w_z = frame_rate_disturbed(r_l, v_l, a_extra)
+    rho = b @ (r_f - r_l)
+    drho = b @ (v_f - v_l) - np.cross([w_x, 0.0, w_z], rho)
+    return np.concatenate([rho, drho])
+
+
+def perturbed_relative_truth(r_l, v_l, r_f, v_f, ts, leader_accel, follower_accels,
+                             rtol=3e-14, breaks=()):
+    """LVLH relative states (T, M, 6) of followers with ECI r_f, v_f (M, 3) about a leader
+    r_l, v_l (3,), under J2 plus extra accelerations: `leader_accel(t, rl, vl)` and, per
+    follower, `follower_accels[m](t, rf, vf, rl, vl)` (ECI km/s^2; None: none).
+    DOP853 on the leader and each follower's ECI offset; relative states formed with the
+    leader's disturbed frame rate. `breaks`: times where an acceleration jumps; the
+    solve restarts there (the state evaluated at a break belongs to the later piece)."""
+    r_f, v_f = np.atleast_2d(r_f), np.atleast_2d(v_f)
+    edges = np.unique(np.concatenate([[ts[0]], [b for b in breaks if ts[0] < b < ts[-1]],
+                                      [ts[-1]]]))
+    zero = lambda *a: np.zeros(3)  # noqa: E731
+    la = leader_accel or zero
+    out = []
+    for m, (rf, vf) in enumerate(zip(r_f, v_f, strict=True)):
+        fa = follower_accels[m] or zero
+
+        def f(t, s, fa=fa):
+            rl, vl, d, dv = s[:3], s[3:6], s[6:9], s[9:12]
+            a_l = la(t, rl, vl)
+            a_f = fa(t, rl + d, vl + dv, rl, vl)
+            return np.concatenate([vl, j2_accel(rl) + a_l, dv,
+                                   _offset_accel(rl, d, MU, RE, J2) + a_f - a_l])
+
+        y0 = np.concatenate([r_l, v_l, rf - r_l, vf - v_l])
+        atol = np.array([1e-12] * 3 + [1e-15] * 3 + [1e-12] * 3 + [1e-15] * 3)
+        pieces = []
+        for k, (a, b) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
+            last = k == len(edges) - 2
+            sel = (ts >= a) & ((ts <= b) if last else (ts < b))
+            # Outputs at a break are taken at the start of the later piece.
+            t_eval = np.append(ts[sel], b) if not last else ts[sel]
+            sol = solve_ivp(f, (a, b), y0, method="DOP853", t_eval=t_eval, rtol=rtol,
+                            atol=atol)
+            assert sol.success
+            pieces.append(sol.y.T[: int(sel.sum())])
+            y0 = sol.y[:, -1]
+        y = np.concatenate(pieces)
+        rel = [relative_lvlh_disturbed(s[:3], s[3:6], la(t, s[:3], s[3:6]),
+                                       s[:3] + s[6:9], s[3:6] + s[9:12])
+               for t, s in zip(ts, y, strict=True)]
+        out.append(np.array(rel))
+    return np.stack(out, 1)

@@ -1,0 +1,410 @@
+"""Disturbance and control accelerations: the protocol and the built-in models.
+
+A disturbance is an `eqx.Module` called as `model(t, r, v, frame) -> a`: time (s), the
+satellite's ECI position (km) and velocity (km/s), and the leader's `DisturbanceFrame`; it returns
+the ECI acceleration, km/s^2, shape (3,). Its parameters are pytree leaves, so
+`jax.grad` reaches them (ballistic coefficients, J_n, thrust values). Models add up:
+`Drag(...) + ZonalHarmonics()`.
+
+`FormationDisturbance` says which model acts on the leader and which on the followers;
+with `per_follower=True` every array leaf of the followers' model carries a leading
+follower axis (one ballistic coefficient, one thrust profile per follower) and the
+model is vmapped with the followers.
+"""
+
+import abc
+from collections.abc import Callable
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+EARTH_ROTATION_RATE = 7.292115e-5  # rad/s
+_EARTH_RADIUS = 6378.137  # km
+_EARTH_MU = 398600.4418  # km^3/s^2
+
+
+class DisturbanceFrame(NamedTuple):
+    """What a model may know besides the satellite's own ECI state.
+
+    - `c`: the leader's ECI <- LVLH rotation, `(3, 3)` (columns: radial, along-track,
+      orbit normal).
+    - `leader`: the leader state (r, vx, h, raan, inc, theta), `(6,)`.
+    - `rel`: the satellite's LVLH relative state, `(6,)` (zeros for the leader).
+    """
+
+    c: Array
+    leader: Array
+    rel: Array
+
+
+def _concrete(*xs) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(xs))
+
+
+def _check(bad, name: str, what: str, value):
+    """Raise ValueError naming `name` where `bad` holds (concrete values only: under a
+    user's jit or grad the parameters are tracers and are checked by the user)."""
+    if not _concrete(value):
+        return
+    value = np.asarray(value)
+    if np.any(bad(value)):
+        shown = np.ravel(value[bad(value)])[:5] if value.ndim else value
+        raise ValueError(f"{name} {what}, got {shown}")
+
+
+class AbstractDisturbance(eqx.Module):
+    """Base class: a pure acceleration model `(t, r, v, frame) -> a_eci` (km/s^2)."""
+
+    @abc.abstractmethod
+    def __call__(self, t, r: Float[Array, "3"], v: Float[Array, "3"], frame: DisturbanceFrame):
+        raise NotImplementedError
+
+    def jump_times(self):
+        """Times (s) where the acceleration jumps, or None; the solver ends steps there."""
+        return None
+
+    def check_span(self, t0: float, t1: float) -> None:
+        """Raise ValueError if the model is not defined on [t0, t1]."""
+
+    def __add__(self, other):
+        if not isinstance(other, AbstractDisturbance):
+            return NotImplemented
+        left = self.terms if isinstance(self, Sum) else (self,)
+        right = other.terms if isinstance(other, Sum) else (other,)
+        return Sum(left + right)
+
+
+class Sum(AbstractDisturbance):
+    """The sum of several models (what `a + b` builds)."""
+
+    terms: tuple
+
+    def __call__(self, t, r, v, frame):
+        return sum(term(t, r, v, frame) for term in self.terms)
+
+    def jump_times(self):
+        jumps = [j for j in (term.jump_times() for term in self.terms) if j is not None]
+        return jnp.concatenate([jnp.ravel(j) for j in jumps]) if jumps else None
+
+    def check_span(self, t0, t1):
+        for term in self.terms:
+            term.check_span(t0, t1)
+
+
+# ------------------------------------------------------------------------------ drag
+
+
+class ExponentialDensity(eqx.Module):
+    """Single-band exponential atmosphere rho(h) = rho0 exp(-(h - h0) / H).
+
+    **Fields:** `rho0` density at `h0`, kg/m^3 (> 0); `h0` reference altitude, km;
+    `scale_height` H, km (> 0). Defaults: Vallado's 400-450 km band.
+    """
+
+    rho0: ArrayLike = 3.725e-12
+    h0: ArrayLike = 400.0
+    scale_height: ArrayLike = 58.515
+
+    def __check_init__(self):
+        _check(lambda x: ~(x > 0), "rho0", "(density, kg/m^3) must be > 0", self.rho0)
+        _check(lambda x: ~(x > 0), "scale_height", "(km) must be > 0", self.scale_height)
+        _check(lambda x: ~np.isfinite(x), "h0", "(km) must be finite", self.h0)
+
+    def __call__(self, h):
+        return self.rho0 * jnp.exp(-(h - self.h0) / self.scale_height)
+
+
+# Vallado, Fundamentals of Astrodynamics and Applications (4th ed., 2013), Table 8-4,
+# "Exponential atmospheric model": base altitude (km), nominal density (kg/m^3).
+# The table's scale height of the top band (1000 km and up) is 268 km.
+_VALLADO_ALTITUDES = (
+    0.0, 25.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0, 100.0, 110.0, 120.0, 130.0,
+    140.0, 150.0, 180.0, 200.0, 250.0, 300.0, 350.0, 400.0, 450.0, 500.0, 600.0, 700.0,
+    800.0, 900.0, 1000.0,
+)
+_VALLADO_DENSITIES = (
+    1.225, 3.899e-2, 1.774e-2, 3.972e-3, 1.057e-3, 3.206e-4, 8.770e-5, 1.905e-5,
+    3.396e-6, 5.297e-7, 9.661e-8, 2.438e-8, 8.484e-9, 3.845e-9, 2.070e-9, 5.464e-10,
+    2.789e-10, 7.248e-11, 2.418e-11, 9.518e-12, 3.725e-12, 1.585e-12, 6.967e-13,
+    1.454e-13, 3.614e-14, 1.170e-14, 5.245e-15, 3.019e-15,
+)
+
+
+class PiecewiseExponentialDensity(eqx.Module):
+    """Piecewise exponential atmosphere by altitude band (default: Vallado 2013, Table 8-4).
+
+    Within band i, rho(h) = rho_i exp(-(h - h_i) / H_i). The table's scale heights make
+    the density jump by up to a few percent at band edges; here each band's H_i is
+    instead derived from the tabulated densities at its two ends,
+    H_i = (h_{i+1} - h_i) / ln(rho_i / rho_{i+1}), so rho(h) is continuous and equals
+    the table at every base altitude (the derived H_i differ from the table's by a few
+    percent). Above the last base altitude `top_scale_height` is used; below the first,
+    the first band is extrapolated.
+
+    **Fields:** `altitudes` (K,) km, strictly increasing; `densities` (K,) kg/m^3 (> 0);
+    `top_scale_height` km (> 0).
+    """
+
+    altitudes: Array = eqx.field(converter=jnp.asarray, default=_VALLADO_ALTITUDES)
+    densities: Array = eqx.field(converter=jnp.asarray, default=_VALLADO_DENSITIES)
+    top_scale_height: ArrayLike = 268.0
+
+    def __check_init__(self):
+        if self.altitudes.ndim != 1 or self.altitudes.shape != self.densities.shape:
+            raise ValueError(
+                "altitudes and densities must be 1-d of the same length, got shapes "
+                f"{self.altitudes.shape} and {self.densities.shape}"
+            )
+        _check(lambda x: ~(x > 0), "densities", "(kg/m^3) must be > 0", self.densities)
+        _check(lambda x: ~(x > 0), "top_scale_height", "(km) must be > 0",
+               self.top_scale_height)
+        if _concrete(self.altitudes):
+            steps = np.diff(np.asarray(self.altitudes))
+            if np.any(~(steps > 0)):
+                raise ValueError(f"altitudes must be strictly increasing, got {self.altitudes}")
+
+    def __call__(self, h):
+        hs, log_rho = self.altitudes, jnp.log(self.densities)
+        # Slope of ln(rho) in each band (-1/H_i); the top band uses top_scale_height.
+        slopes = jnp.append(jnp.diff(log_rho) / jnp.diff(hs), -1.0 / self.top_scale_height)
+        i = jnp.clip(jnp.searchsorted(hs, h, side="right") - 1, 0, hs.shape[0] - 1)
+        return jnp.exp(log_rho[i] + slopes[i] * (h - hs[i]))
+
+
+class Drag(AbstractDisturbance):
+    """Atmospheric drag a = -1/2 rho(h) B |v_rel| v_rel.
+
+    **Fields:**
+
+    - `ballistic`: B = C_D A / m, m^2/kg (>= 0). Per follower: shape `(N,)` inside a
+      `FormationDisturbance(per_follower=True)`.
+    - `density`: `rho(h)` in kg/m^3 of the altitude h in km, e.g. `ExponentialDensity` or
+      `PiecewiseExponentialDensity` (default).
+    - `rotation_rate`: rate (rad/s) of the atmosphere's rotation with the Earth about ECI
+      Z; v_rel = v - omega x r. Default 7.292115e-5; 0 gives a still atmosphere.
+    - `radius`: altitude reference, km: h = |r| - radius (a spherical Earth).
+
+    Units: rho B v^2 is in m/s^2 for v in m/s; with v in km/s the same number times
+    1e6 m/s^2 = 1e3 km/s^2, hence the factor 1e3 in the code.
+    """
+
+    ballistic: ArrayLike
+    density: Callable = eqx.field(default_factory=PiecewiseExponentialDensity)
+    rotation_rate: ArrayLike = EARTH_ROTATION_RATE
+    radius: ArrayLike = _EARTH_RADIUS
+
+    def __check_init__(self):
+        _check(lambda x: ~(x >= 0), "ballistic", "(B = C_D A / m, m^2/kg) must be >= 0",
+               self.ballistic)
+        _check(lambda x: ~np.isfinite(x), "rotation_rate", "(rad/s) must be finite",
+               self.rotation_rate)
+
+    def __call__(self, t, r, v, frame):
+        del t, frame
+        w = self.rotation_rate
+        v_rel = v - jnp.stack([-w * r[1], w * r[0], jnp.zeros_like(r[2])])
+        h = jnp.sqrt(r @ r) - self.radius
+        speed = jnp.sqrt(v_rel @ v_rel)
+        # rho [kg/m^3] B [m^2/kg] v^2 [km^2/s^2] = 1e3 km/s^2 x (the same number).
+        return -0.5e3 * self.density(h) * self.ballistic * speed * v_rel
+
+
+# ---------------------------------------------------------------------- zonal J3..J6
+
+# EGM2008 unnormalized zonal coefficients J_n = -C_n0 (Pavlis et al. 2012).
+EGM2008_ZONALS = (-2.53241051856772e-6, -1.61989759991697e-6, -2.27753590730836e-7,
+                  5.40666576530422e-7)
+
+
+class ZonalHarmonics(AbstractDisturbance):
+    """Zonal harmonics J3..J6 (J2 is in the main model): the acceleration is the
+    gradient, by autodiff, of the potential
+
+        V(r) = -(mu / r) sum_n J_n (Re / r)^n P_n(z / r),   n = 3..6,
+
+    with P_n the Legendre polynomials and z the ECI polar coordinate.
+
+    **Fields:** `j3`, `j4`, `j5`, `j6` (dimensionless; defaults EGM2008), `mu` km^3/s^2,
+    `radius` km (defaults: Earth, as `EARTH`). Set a J_n to 0 to drop it.
+    """
+
+    j3: ArrayLike = EGM2008_ZONALS[0]
+    j4: ArrayLike = EGM2008_ZONALS[1]
+    j5: ArrayLike = EGM2008_ZONALS[2]
+    j6: ArrayLike = EGM2008_ZONALS[3]
+    mu: ArrayLike = _EARTH_MU
+    radius: ArrayLike = _EARTH_RADIUS
+
+    def __check_init__(self):
+        for name in ("j3", "j4", "j5", "j6"):
+            _check(lambda x: ~np.isfinite(x), name, "must be finite", getattr(self, name))
+
+    def potential(self, r: Float[Array, "3"]):
+        """The J3..J6 potential V (km^2/s^2) at ECI position `r` (km); a = grad V."""
+        rn = jnp.sqrt(r @ r)
+        s, q = r[2] / rn, self.radius / rn
+        # Legendre recurrence (n + 1) P_{n+1} = (2n + 1) s P_n - n P_{n-1}.
+        p_prev, p = jnp.ones_like(s), s
+        total = jnp.zeros_like(s)
+        for n, jn in zip(range(2, 7), (None, self.j3, self.j4, self.j5, self.j6), strict=True):
+            p_prev, p = p, ((2 * n - 1) * s * p - (n - 1) * p_prev) / n  # P_n
+            if jn is not None:
+                total = total + jn * q**n * p
+        return -self.mu / rn * total
+
+    def __call__(self, t, r, v, frame):
+        del t, v, frame
+        return jax.grad(self.potential)(r)
+
+
+# ---------------------------------------------------------------------------- thrust
+
+
+class ConstantThrust(AbstractDisturbance):
+    """A constant acceleration in the leader's LVLH frame (radial, along-track, normal).
+
+    **Fields:** `u`, km/s^2, `(3,)` (per follower: `(N, 3)`), finite.
+    """
+
+    u: Array = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        if self.u.shape[-1:] != (3,):
+            raise ValueError(f"u must have shape (..., 3), got shape {self.u.shape}")
+        _check(lambda x: ~np.isfinite(x), "u", "(thrust, km/s^2) must be finite", self.u)
+
+    def __call__(self, t, r, v, frame):
+        del t, r, v
+        return frame.c @ self.u
+
+
+class PiecewiseThrust(AbstractDisturbance):
+    """An acceleration in the leader's LVLH frame, constant on each interval of a time
+    grid: `values[i]` for `times[i] <= t < times[i + 1]`.
+
+    **Fields:** `times` (K + 1,) s, strictly increasing, covering the propagation;
+    `values` (K, 3) km/s^2, finite (one profile per follower: `(N, K, 3)` with
+    `per_follower=True`). The solver ends a step at every grid time, so the jumps cost
+    no accuracy.
+    """
+
+    times: Array = eqx.field(converter=jnp.asarray)
+    values: Array = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        if self.times.ndim < 1 or self.values.shape[-2:] != (self.times.shape[-1] - 1, 3):
+            raise ValueError(
+                "values must have shape (..., K, 3) for times of shape (K + 1,), got "
+                f"values {self.values.shape} and times {self.times.shape}"
+            )
+        _check(lambda x: ~np.isfinite(x), "values", "(thrust, km/s^2) must be finite",
+               self.values)
+        _check(lambda x: ~np.isfinite(x), "times", "(s) must be finite", self.times)
+        if _concrete(self.times) and np.any(~(np.diff(np.asarray(self.times)) > 0)):
+            raise ValueError(f"times must be strictly increasing, got {self.times}")
+
+    def __call__(self, t, r, v, frame):
+        del r, v
+        k = self.values.shape[-2]
+        i = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, k - 1)
+        return frame.c @ self.values[i]
+
+    def jump_times(self):
+        return self.times
+
+    def check_span(self, t0, t1):
+        if not _concrete(self.times):
+            return
+        times = np.asarray(self.times)
+        lo, hi = times[..., 0].max(), times[..., -1].min()
+        if not (lo <= t0 and hi >= t1):
+            raise ValueError(
+                f"thrust times must cover the propagation [{t0}, {t1}] s, got "
+                f"[{lo}, {hi}] s"
+            )
+
+
+class FeedbackThrust(AbstractDisturbance):
+    """A control law in the leader's LVLH frame: `law(t, leader, rel) -> u` (km/s^2,
+    (3,)) of the time, the leader state and the satellite's relative state (zeros for the
+    leader). Make `law` an `eqx.Module` to differentiate with respect to its gains.
+    """
+
+    law: Callable
+
+    def __call__(self, t, r, v, frame):
+        del r, v
+        return frame.c @ jnp.asarray(self.law(t, frame.leader, frame.rel))
+
+
+# ------------------------------------------------------------------------- formation
+
+
+class FormationDisturbance(eqx.Module):
+    """Which model acts on the leader and which on the followers.
+
+    **Fields:**
+
+    - `leader`: model of the leader's disturbance, or None.
+    - `followers`: model of the followers', or None.
+    - `per_follower`: if True, every array leaf of `followers` has a leading axis of
+      length N, one entry per follower (e.g. `Drag(ballistic=jnp.array([...]))`); its
+      Python-float fields stay shared. If False the followers share one model.
+
+    Passing a bare model to `propagate(disturbance=...)` means the same model for the
+    leader and every follower.
+    """
+
+    leader: AbstractDisturbance | None = None
+    followers: AbstractDisturbance | None = None
+    per_follower: bool = eqx.field(static=True, default=False)
+
+    def follower_axes(self):
+        """vmap `in_axes` for `followers`."""
+        if not self.per_follower or self.followers is None:
+            return None
+        return jax.tree.map(lambda x: 0 if eqx.is_array(x) else None, self.followers)
+
+    def jump_times(self):
+        jumps = [m.jump_times() for m in (self.leader, self.followers) if m is not None]
+        jumps = [jnp.ravel(j) for j in jumps if j is not None]
+        return jnp.sort(jnp.concatenate(jumps)) if jumps else None
+
+
+def as_formation_disturbance(disturbance) -> FormationDisturbance | None:
+    """None, a model (shared by all satellites) or a `FormationDisturbance`."""
+    if isinstance(disturbance, FormationDisturbance):
+        none = disturbance.leader is None and disturbance.followers is None
+        return None if none else disturbance
+    if disturbance is None:
+        return None
+    if isinstance(disturbance, AbstractDisturbance):
+        return FormationDisturbance(disturbance, disturbance)
+    raise ValueError(
+        "disturbance must be None, a disturbance model (e.g. fj.Drag) or a "
+        f"fj.FormationDisturbance, got {type(disturbance).__name__}"
+    )
+
+
+def check_disturbance(disturbance, n_followers: int, span=None):
+    """Normalize `disturbance` and check it against the formation and the time span
+    `(t0, t1)` (s; None when the times are traced)."""
+    d = as_formation_disturbance(disturbance)
+    if d is None:
+        return None
+    if d.per_follower and d.followers is not None:
+        for path, leaf in jax.tree_util.tree_leaves_with_path(d.followers):
+            if eqx.is_array(leaf) and (leaf.ndim == 0 or leaf.shape[0] != n_followers):
+                raise ValueError(
+                    "disturbance.followers: with per_follower=True every array leaf needs "
+                    f"a leading axis of length N = {n_followers}; "
+                    f"{jax.tree_util.keystr(path)} has shape {leaf.shape}"
+                )
+    for m in (d.leader, d.followers):
+        if m is not None and span is not None:
+            m.check_span(*span)
+    return d
