@@ -351,9 +351,12 @@ class FormationDisturbance(eqx.Module):
 
     - `leader`: model of the leader's disturbance, or None.
     - `followers`: model of the followers', or None.
-    - `per_follower`: if True, every array leaf of `followers` has a leading axis of
-      length N, one entry per follower (e.g. `Drag(ballistic=jnp.array([...]))`); its
-      Python-float fields stay shared. If False the followers share one model.
+    - `per_follower`: which leaves of `followers` carry a leading axis of length N, one
+      entry per follower: a tuple of field names (e.g. `("ballistic",)` for
+      `Drag(ballistic=jnp.array([...]))`, `("values",)` for one `PiecewiseThrust`
+      profile per follower; a leaf is batched if any attribute on its path has one of
+      these names), True for every array leaf, or False (default) for one model shared
+      by all followers.
 
     Passing a bare model to `propagate(disturbance=...)` means the same model for the
     leader and every follower.
@@ -361,13 +364,34 @@ class FormationDisturbance(eqx.Module):
 
     leader: AbstractDisturbance | None = None
     followers: AbstractDisturbance | None = None
-    per_follower: bool = eqx.field(static=True, default=False)
+    per_follower: bool | tuple[str, ...] = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        ok = isinstance(self.per_follower, bool) or (
+            isinstance(self.per_follower, tuple)
+            and all(isinstance(n, str) for n in self.per_follower)
+        )
+        if not ok:
+            raise ValueError(
+                "per_follower must be a bool or a tuple of field names, got "
+                f"{self.per_follower!r}"
+            )
+
+    def _batched(self, path, leaf) -> bool:
+        if not eqx.is_array(leaf) or self.per_follower is False:
+            return False
+        if self.per_follower is True:
+            return True
+        names = {getattr(k, "name", None) for k in path}
+        return bool(names & set(self.per_follower))
 
     def follower_axes(self):
-        """vmap `in_axes` for `followers`."""
+        """vmap `in_axes` for `followers`: 0 for per-follower leaves, None otherwise."""
         if not self.per_follower or self.followers is None:
             return None
-        return jax.tree.map(lambda x: 0 if eqx.is_array(x) else None, self.followers)
+        return jax.tree_util.tree_map_with_path(
+            lambda p, x: 0 if self._batched(p, x) else None, self.followers
+        )
 
     def jump_times(self):
         jumps = [m.jump_times() for m in (self.leader, self.followers) if m is not None]
@@ -397,13 +421,22 @@ def check_disturbance(disturbance, n_followers: int, span=None):
     if d is None:
         return None
     if d.per_follower and d.followers is not None:
+        n_batched = 0
         for path, leaf in jax.tree_util.tree_leaves_with_path(d.followers):
-            if eqx.is_array(leaf) and (leaf.ndim == 0 or leaf.shape[0] != n_followers):
+            if not d._batched(path, leaf):
+                continue
+            n_batched += 1
+            if leaf.ndim == 0 or leaf.shape[0] != n_followers:
                 raise ValueError(
-                    "disturbance.followers: with per_follower=True every array leaf needs "
-                    f"a leading axis of length N = {n_followers}; "
-                    f"{jax.tree_util.keystr(path)} has shape {leaf.shape}"
+                    f"disturbance.followers: per_follower={d.per_follower!r} needs a "
+                    f"leading axis of length N = {n_followers} on "
+                    f"{jax.tree_util.keystr(path)}, which has shape {jnp.shape(leaf)}"
                 )
+        if n_batched == 0:
+            raise ValueError(
+                f"disturbance.per_follower={d.per_follower!r} names no array leaf of "
+                "disturbance.followers"
+            )
     for m in (d.leader, d.followers):
         if m is not None and span is not None:
             m.check_span(*span)

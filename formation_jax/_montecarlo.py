@@ -414,6 +414,7 @@ def monte_carlo(
     solver: diffrax.AbstractSolver | None = None,
     max_steps: int = DEFAULT_MAX_STEPS,
     dt0: float | None = None,
+    disturbance=None,
 ) -> MonteCarloResult:
     """Monte Carlo dispersion analysis of a formation.
 
@@ -437,7 +438,8 @@ def monte_carlo(
     - `histogram_bins`: resolution of the streaming percentile histogram.
     - `devices`: devices to shard the sample axis over; default `jax.devices()`.
     - `progress`: show a tqdm bar over chunks.
-    - solver options as `propagate`.
+    - solver options and `disturbance` as `propagate` (the same disturbance for every
+      sample).
 
     **Failures.** A sample whose initial state is invalid (non-finite, not an elliptic
     orbit above the surface, or a follower inside the body), whose solve fails (e.g.
@@ -487,6 +489,11 @@ def monte_carlo(
     body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
     options = dict(rtol=float(rtol), atol=float(atol), solver=solver, max_steps=max_steps,
                    dt0=dt0)
+    if disturbance is not None:
+        from ._disturbance import check_disturbance
+
+        span = (float(ts[0]), float(ts[-1]))
+        options["disturbance"] = check_disturbance(disturbance, rel0.shape[0], span)
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
     n_samples = int(n_samples)

@@ -131,6 +131,7 @@ def stm(
     solver: diffrax.AbstractSolver | None = None,
     max_steps: int = DEFAULT_MAX_STEPS,
     dt0: float | None = None,
+    disturbance=None,
 ) -> StateTransition:
     """State-transition matrices of the nonlinear J2 formation, for every follower at once.
 
@@ -141,14 +142,19 @@ def stm(
     followers.
 
     **Arguments:** as `propagate`: `leader0` `(6,)`, `rel0` `(N, 6)` or `(6,)`, `ts`
-    `(T,)` s, `body`, and the solver options. `wrt_leader=False` skips the derivatives
-    with respect to the leader (half the cost).
+    `(T,)` s, `body`, `disturbance`, and the solver options. `wrt_leader=False` skips
+    the derivatives with respect to the leader (half the cost).
 
     **Returns:** a `StateTransition` with `rel_rel` `(T, N, 6, 6)`, `rel_leader`
     `(T, N, 6, 6)` and `leader_leader` `(T, 6, 6)`.
     """
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)
     options = _solver_options(rtol, atol, solver, max_steps, dt0)
+    if disturbance is not None:
+        from ._disturbance import check_disturbance
+
+        span = (float(ts[0]), float(ts[-1]))
+        options["disturbance"] = check_disturbance(disturbance, rel.shape[0], span)
     leader, relative, rr, rl, ll = _stm(leader0, rel, ts, body, options, bool(wrt_leader))
     if single:
         relative, rr = relative[:, 0], rr[:, 0]
