@@ -19,6 +19,10 @@ if TYPE_CHECKING:
     from ._body import Body as Body
     from ._cache import default_cache_dir as default_cache_dir
     from ._cache import enable_compilation_cache as enable_compilation_cache
+    from ._control import DiscreteControl as DiscreteControl
+    from ._control import control_matrix as control_matrix
+    from ._control import controlled_system as controlled_system
+    from ._control import discretize_control as discretize_control
     from ._covariance import CovariancePrediction as CovariancePrediction
     from ._covariance import linear_covariance as linear_covariance
     from ._covariance import predict_covariance as predict_covariance

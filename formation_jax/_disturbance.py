@@ -258,7 +258,29 @@ class ZonalHarmonics(AbstractDisturbance):
 
     def __call__(self, t, r, v, frame):
         del t, v, frame
-        return jax.grad(self.potential)(r)
+        # grad V in closed form (exact; cheaper to compile and run than autodiff of
+        # `potential`, which the tests compare it with): with s = z / r,
+        # grad V_n = -mu J_n Re^n [-(n + 1) P_n r_hat / r^(n+2) + P_n'(s) grad s / r^(n+1)],
+        # grad s = (e_z - s r_hat) / r, and P_n' = s P_{n-1}' + n P_{n-1}.
+        rn = jnp.sqrt(r @ r)
+        inv = 1 / rn
+        r_hat = r * inv
+        s, q = r[2] * inv, self.radius * inv
+        p_prev, p = jnp.ones_like(s), s
+        dp = jnp.ones_like(s)
+        radial = jnp.zeros_like(s)  # coefficient of r_hat
+        polar = jnp.zeros_like(s)  # coefficient of grad s * r
+        for n, jn in zip(range(2, 7), (None, self.j3, self.j4, self.j5, self.j6), strict=True):
+            p_new = ((2 * n - 1) * s * p - (n - 1) * p_prev) / n
+            dp_new = s * dp + n * p
+            p_prev, p, dp = p, p_new, dp_new
+            if jn is not None:
+                c = jn * q**n
+                radial = radial - (n + 1) * c * p
+                polar = polar + c * dp
+        scale = -self.mu * inv**2
+        e_z = jnp.zeros_like(r).at[2].set(1.0)
+        return scale * (radial * r_hat + polar * (e_z - s * r_hat))
 
 
 # ---------------------------------------------------------------------------- thrust

@@ -224,6 +224,8 @@ def test_zonal_acceleration_is_the_gradient_of_the_potential():
                        / (2 * eps) for e in np.eye(3)])
         np.testing.assert_allclose(a, fd, rtol=1e-6, atol=1e-9 * np.abs(a).max())
         np.testing.assert_allclose(a, ref.zonal_accel(r), rtol=1e-12, atol=1e-22)
+        auto = np.asarray(jax.grad(model.potential)(jnp.asarray(r)))
+        np.testing.assert_allclose(a, auto, rtol=1e-12, atol=1e-22)
         np.testing.assert_allclose(float(model.potential(jnp.asarray(r))),
                                    ref.zonal_potential(r), rtol=1e-13)
 
