@@ -103,6 +103,9 @@ if TYPE_CHECKING:
     from ._montecarlo import monte_carlo as monte_carlo
     from ._propagate import Trajectory as Trajectory
     from ._propagate import propagate as propagate
+    from ._reconfigure import Reconfiguration as Reconfiguration
+    from ._reconfigure import pco_delta_v_lower_bound as pco_delta_v_lower_bound
+    from ._reconfigure import reconfigure as reconfigure
     from ._reference_models import KeplerReference as KeplerReference
     from ._reference_models import SchweighartSedwickParams as SchweighartSedwickParams
     from ._reference_models import hcw_field as hcw_field
