@@ -134,16 +134,29 @@ _VALLADO_DENSITIES = (
 )
 
 
+def _ramp_correction(x, w):
+    """S_w(x) - max(x, 0), where S_w is max(x, 0) with its corner rounded over |x| < w:
+    S_w' is the quintic smootherstep of t = (x + w) / (2 w), so S_w is C^3 and equals
+    max(x, 0) exactly outside the window."""
+    t = jnp.clip((x + w) / (2 * w), 0.0, 1.0)
+    return 2 * w * t**4 * (t**2 - 3 * t + 2.5) + jnp.maximum(x - w, 0.0) - jnp.maximum(x, 0.0)
+
+
 class PiecewiseExponentialDensity(eqx.Module):
     """Piecewise exponential atmosphere by altitude band (default: Vallado 2013, Table 8-4).
 
-    Within band i, rho(h) = rho_i exp(-(h - h_i) / H_i). The table's scale heights make
-    the density jump by up to a few percent at band edges; here each band's H_i is
-    instead derived from the tabulated densities at its two ends,
-    H_i = (h_{i+1} - h_i) / ln(rho_i / rho_{i+1}), so rho(h) is continuous and equals
-    the table at every base altitude (the derived H_i differ from the table's by a few
-    percent). Above the last base altitude `top_scale_height` is used; below the first,
-    the first band is extrapolated.
+    ln(rho) is interpolated linearly between the tabulated base densities (so each
+    band is an exponential, with H_i = (h_i+1 - h_i) / ln(rho_i / rho_i+1)), and each
+    corner of that interpolant is rounded over a window of +-w_k (a quarter of the
+    narrower adjacent band, 12.5 km at 400 km) so that rho(h) is smooth (C^3). Why: with
+    the table's own scale heights rho(h) jumps by up to a few percent at band edges,
+    and even a bare corner of a continuous fit costs an adaptive solver four times the
+    steps whenever some follower crosses a base altitude. Outside the windows rho(h)
+    is exactly the log-linear interpolant; at a base altitude ln(rho) differs from the
+    table by 0.156 w_k times the change of slope there: at most 1.3 % in rho for the
+    default table (0.3 % at 400 km), well inside the model's own uncertainty. The
+    derived H_i differ from the table's by a few percent. Above the last base altitude
+    `top_scale_height` is used; below the first the first band is extrapolated.
 
     **Fields:** `altitudes` (K,) km, strictly increasing; `densities` (K,) kg/m^3 (> 0);
     `top_scale_height` km (> 0).
@@ -159,6 +172,8 @@ class PiecewiseExponentialDensity(eqx.Module):
                 "altitudes and densities must be 1-d of the same length, got shapes "
                 f"{self.altitudes.shape} and {self.densities.shape}"
             )
+        if self.altitudes.shape[0] < 2:
+            raise ValueError("altitudes must hold at least 2 base altitudes")
         _check(lambda x: ~(x > 0), "densities", "(kg/m^3) must be > 0", self.densities)
         _check(lambda x: ~(x > 0), "top_scale_height", "(km) must be > 0",
                self.top_scale_height)
@@ -169,10 +184,22 @@ class PiecewiseExponentialDensity(eqx.Module):
 
     def __call__(self, h):
         hs, log_rho = self.altitudes, jnp.log(self.densities)
-        # Slope of ln(rho) in each band (-1/H_i); the top band uses top_scale_height.
-        slopes = jnp.append(jnp.diff(log_rho) / jnp.diff(hs), -1.0 / self.top_scale_height)
-        i = jnp.clip(jnp.searchsorted(hs, h, side="right") - 1, 0, hs.shape[0] - 1)
-        return jnp.exp(log_rho[i] + slopes[i] * (h - hs[i]))
+        k = hs.shape[0]
+        widths = jnp.diff(hs)
+        # Slope of ln(rho) in each band (the top band's from top_scale_height), its
+        # change at each base altitude (none at the first) and the rounding windows.
+        slopes = jnp.append(jnp.diff(log_rho) / widths, -1.0 / self.top_scale_height)
+        kinks = jnp.concatenate([jnp.zeros(1, slopes.dtype), jnp.diff(slopes)])
+        big = jnp.full(1, jnp.inf, widths.dtype)
+        w = 0.25 * jnp.minimum(jnp.concatenate([big, widths]), jnp.concatenate([widths, big]))
+        w = w.at[0].set(1.0)  # unused: no kink at the first base altitude
+        # Band index by counting (cheaper than a binary search when vmapped).
+        i = jnp.clip(jnp.sum(h >= hs) - 1, 0, k - 1)
+        j = jnp.minimum(i + 1, k - 1)
+        upper = jnp.where(i + 1 < k, kinks[j] * _ramp_correction(h - hs[j], w[j]), 0.0)
+        log_q = (log_rho[i] + slopes[i] * (h - hs[i])
+                 + kinks[i] * _ramp_correction(h - hs[i], w[i]) + upper)
+        return jnp.exp(log_q)
 
 
 class Drag(AbstractDisturbance):

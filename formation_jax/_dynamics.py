@@ -100,10 +100,11 @@ def _inv_pow_diffs(r, d):
 
 
 def follower_derivative(
-    rel: Float[ArrayLike, "6"], terms: LeaderTerms, body: Body
+    rel: Float[ArrayLike, "6"], terms: LeaderTerms, body: Body, accel=None
 ) -> Float[Array, "6"]:
     """d/dt of ONE follower's LVLH state (x, y, z, x', y', z') in the exact nonlinear J2
-    model (Xu & Wang 2008), given the shared leader quantities."""
+    model (Xu & Wang 2008), given the shared leader quantities. `accel` (optional, (3,),
+    km/s^2): an extra LVLH acceleration of the follower relative to the leader."""
     x, y, z, dx, dy, dz = rel
     r, si, ci, st, ct = terms.r, terms.sin_i, terms.cos_i, terms.sin_theta, terms.cos_theta
     w_x, w_z, a_x, a_z = terms.w_x, terms.w_z, terms.a_x, terms.a_z
@@ -132,6 +133,8 @@ def follower_derivative(
         - d_zeta * si * ct
     )
     ddz = -2 * dy * w_x - x * w_x * w_z - y * a_x - z * (eta_j2 - w_x**2) - d_zeta * ci
+    if accel is not None:
+        ddx, ddy, ddz = ddx + accel[0], ddy + accel[1], ddz + accel[2]
     return jnp.stack([dx, dy, dz, ddx, ddy, ddz])
 
 
@@ -246,9 +249,8 @@ def disturbed_follower_derivative(t, rel, terms: LeaderTerms, kin: _LeaderKinema
     none) and the leader's (in `kin`)."""
     from ._disturbance import DisturbanceFrame
 
-    base = follower_derivative(rel, terms, body)
     if model is None:
-        a_f = jnp.zeros(3, base.dtype)
+        return follower_derivative(rel, terms, body, -kin.a_lvlh)
     else:
         rho, drho = rel[:3], rel[3:]
         w_x, w_z = terms.w_x, terms.w_z
@@ -257,7 +259,7 @@ def disturbed_follower_derivative(t, rel, terms: LeaderTerms, kin: _LeaderKinema
         r_f = kin.r_eci + kin.c @ rho
         v_f = kin.v_eci + kin.c @ v_rel
         a_f = kin.c.T @ model(t, r_f, v_f, DisturbanceFrame(kin.c, kin.leader, rel))
-    return base.at[3:].add(a_f - kin.a_lvlh)
+    return follower_derivative(rel, terms, body, a_f - kin.a_lvlh)
 
 
 def disturbed_formation_field(t, y: FormationState, args, *, follower_axis: int = 0):

@@ -325,11 +325,27 @@ def exponential_density(h, rho0, h0, scale):
 
 
 def vallado_density(h):
-    """Density continuous in h: ln(rho) linear between the table's base altitudes, the
-    table's top-band scale height above 1000 km."""
-    if h >= VALLADO_H[-1]:
-        return VALLADO_RHO[-1] * np.exp(-(h - VALLADO_H[-1]) / 268.0)
-    return float(np.exp(np.interp(h, VALLADO_H, np.log(VALLADO_RHO))))
+    """ln(rho) linear between the table's base altitudes (top band: H = 268 km), each
+    corner max(h - h_k, 0) replaced by its C^3 rounding over |h - h_k| < w_k (a quarter
+    of the narrower adjacent band): ln rho = ln rho_0 + s_0 (h - h_0)
+    + sum_k (s_k - s_k-1) S_k(h - h_k), summed over every base altitude."""
+    hs, lr = VALLADO_H, np.log(VALLADO_RHO)
+    slopes = np.append(np.diff(lr) / np.diff(hs), -1 / 268.0)
+    widths = np.diff(hs)
+    total = lr[0] + slopes[0] * (h - hs[0])
+    for k in range(1, len(hs)):
+        w = 0.25 * min(widths[k - 1], widths[k] if k < len(widths) else np.inf)
+        x = h - hs[k]
+        if x <= -w:
+            ramp = 0.0
+        elif x >= w:
+            ramp = x
+        else:
+            # S(x) = integral of the smootherstep 6t^5 - 15t^4 + 10t^3, t = (x + w) / 2w.
+            t = (x + w) / (2 * w)
+            ramp = 2 * w * (t**6 - 3 * t**5 + 2.5 * t**4)
+        total += (slopes[k] - slopes[k - 1]) * ramp
+    return float(np.exp(total))
 
 
 def drag_accel(r, v, ballistic, density, omega=EARTH_ROT, re=RE):

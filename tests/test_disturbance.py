@@ -240,19 +240,25 @@ def test_each_zonal_term_is_a_leaf():
     assert np.all(np.asarray(base(0.0, r, None, None)) == 0)
 
 
-def test_piecewise_density_is_continuous_and_matches_the_table():
-    dens = fj.PiecewiseExponentialDensity()
+def test_piecewise_density_is_smooth_and_matches_the_table():
+    dens = jax.jit(jax.vmap(fj.PiecewiseExponentialDensity()))
     hs = ref.VALLADO_H
-    np.testing.assert_allclose(np.asarray(jax.vmap(dens)(jnp.asarray(hs))), ref.VALLADO_RHO,
-                               rtol=1e-12)
-    eps = 1e-7
-    lo = np.asarray(jax.vmap(dens)(jnp.asarray(hs[1:] - eps)))
-    hi = np.asarray(jax.vmap(dens)(jnp.asarray(hs[1:] + eps)))
-    np.testing.assert_allclose(lo, hi, rtol=1e-6)
-    for h in (123.4, 417.0, 777.7, 1500.0):
-        np.testing.assert_allclose(float(dens(h)), ref.vallado_density(h), rtol=1e-12)
-    # Within a few percent of the table's own band scale height at 420 km (H = 58.515 km).
-    assert abs(float(dens(420.0)) / (3.725e-12 * np.exp(-20 / 58.515)) - 1) < 0.03
+    # At the base altitudes: the table, to the rounding of the corners (<= 1.3 %).
+    np.testing.assert_allclose(np.asarray(dens(jnp.asarray(hs))), ref.VALLADO_RHO, rtol=1.3e-2)
+    # Mid-band, outside the rounding windows: exactly the log-linear interpolant.
+    mid = (hs[1:] + hs[:-1]) / 2
+    loglin = np.exp(np.interp(mid, hs, np.log(ref.VALLADO_RHO)))
+    np.testing.assert_allclose(np.asarray(dens(jnp.asarray(mid))), loglin, rtol=1e-12)
+    # Continuous with a continuous derivative across every base altitude.
+    eps = 1e-6
+    lo, hi = dens(jnp.asarray(hs[1:] - eps)), dens(jnp.asarray(hs[1:] + eps))
+    np.testing.assert_allclose(np.asarray(lo), np.asarray(hi), rtol=1e-6)
+    d = jax.jit(jax.vmap(jax.grad(lambda h: jnp.log(fj.PiecewiseExponentialDensity()(h)))))
+    np.testing.assert_allclose(np.asarray(d(jnp.asarray(hs[1:] - eps))),
+                               np.asarray(d(jnp.asarray(hs[1:] + eps))), rtol=1e-5)
+    for h in (123.4, 398.0, 417.0, 777.7, 1003.0, 1500.0):
+        np.testing.assert_allclose(float(dens(jnp.asarray([h]))[0]), ref.vallado_density(h),
+                                   rtol=1e-12)
 
 
 def test_drag_acceleration_matches_the_formula():
