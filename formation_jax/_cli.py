@@ -59,6 +59,10 @@ def _print_table(title, rows, leader_drift):
 
 def demo(args) -> int:
     _enable_x64()
+    if getattr(args, "drag", False):
+        from ._cli_drag import drag_demo
+
+        return drag_demo(args)
     if args.plot:
         _require_matplotlib()
     import diffrax
@@ -165,6 +169,8 @@ def main(argv=None) -> int:
     p.add_argument("--followers", type=int, default=4)
     p.add_argument("--orbits", type=int, default=10)
     p.add_argument("--plot", metavar="FILE", help="write a figure of the relative orbits")
+    p.add_argument("--drag", action="store_true",
+                   help="differential drag at 400 km instead (followers with other B)")
     p.set_defaults(func=demo)
     try:
         from ._cli_design import add_design_parser
