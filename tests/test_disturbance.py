@@ -110,7 +110,8 @@ def _case(name):
 
 
 CASES = ["thrust_leader_only", "thrust_followers_only", "zonal_j3_j6_eccentric",
-         "drag_table_400km", "drag_exponential_still_air"]
+         "drag_table_400km",
+         pytest.param("drag_exponential_still_air", marks=pytest.mark.slow)]
 
 
 @pytest.mark.parametrize("name", CASES)

@@ -4,6 +4,7 @@ disturbance, and the discrete-time controlled linear model against the ECI truth
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import reference as ref
 
 import formation_jax as fj
@@ -33,32 +34,33 @@ def _check_grad(f, p0, step, rtol, jac=jax.jacrev):
     assert np.abs(fd).max() > 0
 
 
-def test_gradient_wrt_ballistic_coefficient():
-    r_l, v_l, r_f, v_f, leader0, period = _leo()
-    ts = jnp.array([0.0, 2 * period])
-    rel0 = fj.relative_from_eci(r_l, v_l, r_f, v_f, disturbance=fj.Drag(0.01))
-
-    def f(b):
-        d = fj.FormationDisturbance(leader=fj.Drag(0.01), followers=fj.Drag(b[None]),
-                                    per_follower=("ballistic",))
-        return _final_position(leader0, rel0, ts, d, adjoint="forward")
-
-    # Forward mode for one parameter (reverse mode is checked with the thrust below and
-    # compiles about three times longer).
-    _check_grad(f, jnp.asarray(0.03), 1e-4, 1e-5, jax.jacfwd)
-
-
-def test_gradient_wrt_j3():
+def test_gradient_wrt_ballistic_coefficient_and_j3():
+    # Forward mode, one solve for both parameters (reverse mode is checked with the thrust
+    # below and compiles about three times longer).
     r_l, v_l, r_f, v_f, leader0, period = _leo(e=0.01)
-    ts = jnp.array([0.0, period])
+    ts = jnp.array([0.0, 2 * period])
 
-    def f(j3):
-        # J3 on the leader and the follower; the conversion's w_x uses the same J3.
-        d = fj.ZonalHarmonics(j3=j3, j4=0.0, j5=0.0, j6=0.0)
+    def f(p):
+        b, j3 = p[0] * 1e-2, p[1] * 1e-6  # scaled so that one step size suits both
+        zonal = fj.ZonalHarmonics(j3=j3, j4=0.0, j5=0.0, j6=0.0)
+        d = fj.FormationDisturbance(
+            leader=fj.Drag(0.01) + zonal, followers=fj.Drag(b[None]) + zonal,
+            per_follower=("ballistic",))
+        # The conversion's w_x uses the same J3 (and drag) as the propagation.
         rel = fj.relative_from_eci(r_l, v_l, r_f, v_f, disturbance=d)
-        return _final_position(leader0, rel, ts, d, adjoint="forward")
+        # Tight tolerances: J3 moves the follower by micrometres here, and finite
+        # differences at the default ones would be mostly solver noise.
+        traj = fj.propagate(leader0, rel, ts, disturbance=d, adjoint="forward", rtol=1e-13,
+                            atol=1e-14)
+        return traj.relative[-1, 0, :3]
 
-    _check_grad(f, jnp.asarray(-2.5e-6), 1e-7, 1e-5, jax.jacfwd)
+    p0 = jnp.array([3.0, -2.5])
+    jac = np.asarray(jax.jacfwd(f)(p0))
+    for k, step in enumerate((1e-2, 1e-1)):
+        dp = jnp.zeros(2).at[k].set(step)
+        fd = (np.asarray(f(p0 + dp)) - np.asarray(f(p0 - dp))) / (2 * step)
+        assert np.abs(fd).max() > 0
+        np.testing.assert_allclose(jac[:, k], fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max())
 
 
 def test_gradient_wrt_thrust_values():
@@ -77,7 +79,7 @@ def test_gradient_wrt_thrust_values():
     _check_grad(f, jnp.asarray(2e-8), 1e-9, 1e-6)
 
 
-def test_stm_and_monte_carlo_take_a_disturbance():
+def test_stm_takes_a_disturbance():
     r_l, v_l, r_f, v_f, leader0, period = _leo()
     ts = jnp.linspace(0.0, period, 3)
     d = fj.Drag(0.02) + fj.ZonalHarmonics()
@@ -94,6 +96,14 @@ def test_stm_and_monte_carlo_take_a_disturbance():
                                    rtol=1e-5, atol=1e-7 * np.abs(fd).max())
     plain = fj.stm(leader0, rel0, ts, wrt_leader=False)
     assert np.abs(np.asarray(st.relative - plain.relative)).max() > 1e-6
+
+
+@pytest.mark.slow
+def test_monte_carlo_takes_a_disturbance():
+    r_l, v_l, r_f, v_f, leader0, period = _leo()
+    ts = jnp.linspace(0.0, period, 3)
+    d = fj.Drag(0.02) + fj.ZonalHarmonics()
+    rel0 = fj.relative_from_eci(r_l, v_l, r_f, v_f, disturbance=d)
     res = fj.monte_carlo(leader0, rel0, ts, jax.random.key(0), 4,
                          rel_cov=jnp.diag(jnp.array([1e-6] * 3 + [1e-12] * 3)),
                          disturbance=d, progress=False)
