@@ -11,6 +11,7 @@
 
     python benchmarks/bench_perturbations.py            # N = 1, 100, 10000
     python benchmarks/bench_perturbations.py --quick    # N = 1, 100
+    python benchmarks/bench_perturbations.py --breakdown 10000   # each model alone
 """
 
 import argparse
@@ -70,6 +71,35 @@ def bench_propagate(n, repeats):
           f"ratio {w1 / w0:.2f}x  (per step {(w1 / s1) / (w0 / s0):.2f}x)")
 
 
+def breakdown(n, repeats=3):
+    """ms per solver step, one model at a time, at N followers (best of `repeats`)."""
+    leader0, rel0, ts, rng = formation(n)
+    b = jnp.asarray(rng.uniform(0.005, 0.03, n))
+    per = ("ballistic",)
+    cases = [
+        ("J2 alone", None),
+        ("follower thrust",
+         fj.FormationDisturbance(followers=fj.ConstantThrust(jnp.array([1e-9, 0.0, 0.0])))),
+        ("leader drag only", fj.FormationDisturbance(leader=fj.Drag(0.01))),
+        ("J3..J6", fj.ZonalHarmonics()),
+        ("drag, exponential", fj.Drag(0.01, density=fj.ExponentialDensity())),
+        ("drag, Vallado table", fj.FormationDisturbance(leader=fj.Drag(0.01), followers=fj.Drag(b),
+                                                        per_follower=per)),
+        ("drag + J3..J6", fj.FormationDisturbance(leader=fj.Drag(0.01) + fj.ZonalHarmonics(),
+                                                  followers=fj.Drag(b) + fj.ZonalHarmonics(),
+                                                  per_follower=per)),
+    ]
+    for name, d in cases:
+        def run(d=d):
+            return fj.propagate(leader0, rel0, ts, disturbance=d)
+
+        jax.block_until_ready(run().relative)
+        best, traj = min((_timed(run, 1) for _ in range(repeats)), key=lambda x: x[0])
+        steps = int(traj.num_steps)
+        print(f"N = {n}: {name:20s} {best * 1e3:9.1f} ms, {steps} steps, "
+              f"{best / steps * 1e3:.3f} ms/step")
+
+
 def bench_reconfigure():
     leader0 = fj.leader_from_elements(fj.EARTH.radius + 500.0, 1e-3, np.radians(50.0),
                                       0.3, 0.5, 0.1)
@@ -90,9 +120,14 @@ def bench_reconfigure():
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="N = 1, 100 only")
+    parser.add_argument("--breakdown", type=int, metavar="N",
+                        help="only the cost of each model alone at N followers")
     args = parser.parse_args()
     print(f"jax {jax.__version__}, {platform.processor() or platform.machine()}, "
           f"{jax.devices()[0].platform}")
+    if args.breakdown:
+        breakdown(args.breakdown)
+        return
     for n in (1, 100) if args.quick else (1, 100, 10_000):
         bench_propagate(n, repeats=5 if n < 10_000 else 3)
     bench_reconfigure()
