@@ -56,6 +56,15 @@ def _check(bad, name: str, what: str, value):
         raise ValueError(f"{name} {what}, got {shown}")
 
 
+def rotate(c, x):
+    """c @ x written out (vmapped, a batched 3x3 product is slow on CPU)."""
+    return c[:, 0] * x[0] + c[:, 1] * x[1] + c[:, 2] * x[2]
+
+
+def _norm3(x):
+    return jnp.sqrt(x[0] ** 2 + x[1] ** 2 + x[2] ** 2)
+
+
 class AbstractDisturbance(eqx.Module):
     """Base class: a pure acceleration model `(t, r, v, frame) -> a_eci` (km/s^2)."""
 
@@ -234,8 +243,10 @@ class Drag(AbstractDisturbance):
         del t, frame
         w = self.rotation_rate
         v_rel = v - jnp.stack([-w * r[1], w * r[0], jnp.zeros_like(r[2])])
-        h = jnp.sqrt(r @ r) - self.radius
-        speed = jnp.sqrt(v_rel @ v_rel)
+        # Sums of squares, not `r @ r`: vmapped, a length-3 dot becomes a batched
+        # matrix product, several times slower on CPU than the elementwise form.
+        h = _norm3(r) - self.radius
+        speed = _norm3(v_rel)
         # rho [kg/m^3] B [m^2/kg] v^2 [km^2/s^2] = 1e3 km/s^2 x (the same number).
         return -0.5e3 * self.density(h) * self.ballistic * speed * v_rel
 
@@ -272,7 +283,7 @@ class ZonalHarmonics(AbstractDisturbance):
 
     def potential(self, r: Float[Array, "3"]):
         """The J3..J6 potential V (km^2/s^2) at ECI position `r` (km); a = grad V."""
-        rn = jnp.sqrt(r @ r)
+        rn = _norm3(r)
         s, q = r[2] / rn, self.radius / rn
         # Legendre recurrence (n + 1) P_{n+1} = (2n + 1) s P_n - n P_{n-1}.
         p_prev, p = jnp.ones_like(s), s
@@ -289,7 +300,7 @@ class ZonalHarmonics(AbstractDisturbance):
         # `potential`, which the tests compare it with): with s = z / r,
         # grad V_n = -mu J_n Re^n [-(n + 1) P_n r_hat / r^(n+2) + P_n'(s) grad s / r^(n+1)],
         # grad s = (e_z - s r_hat) / r, and P_n' = s P_{n-1}' + n P_{n-1}.
-        rn = jnp.sqrt(r @ r)
+        rn = _norm3(r)
         inv = 1 / rn
         r_hat = r * inv
         s, q = r[2] * inv, self.radius * inv
@@ -306,8 +317,8 @@ class ZonalHarmonics(AbstractDisturbance):
                 radial = radial - (n + 1) * c * p
                 polar = polar + c * dp
         scale = -self.mu * inv**2
-        e_z = jnp.zeros_like(r).at[2].set(1.0)
-        return scale * (radial * r_hat + polar * (e_z - s * r_hat))
+        coef = radial - polar * s  # along r_hat; grad s adds `polar` along e_z
+        return scale * jnp.stack([coef * r_hat[0], coef * r_hat[1], coef * r_hat[2] + polar])
 
 
 # ---------------------------------------------------------------------------- thrust
@@ -328,7 +339,7 @@ class ConstantThrust(AbstractDisturbance):
 
     def __call__(self, t, r, v, frame):
         del t, r, v
-        return frame.c @ self.u
+        return rotate(frame.c, self.u)
 
 
 class PiecewiseThrust(AbstractDisturbance):
@@ -360,7 +371,7 @@ class PiecewiseThrust(AbstractDisturbance):
         del r, v
         k = self.values.shape[-2]
         i = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, k - 1)
-        return frame.c @ self.values[i]
+        return rotate(frame.c, self.values[i])
 
     def jump_times(self):
         return self.times
@@ -387,7 +398,7 @@ class FeedbackThrust(AbstractDisturbance):
 
     def __call__(self, t, r, v, frame):
         del r, v
-        return frame.c @ jnp.asarray(self.law(t, frame.leader, frame.rel))
+        return rotate(frame.c, jnp.asarray(self.law(t, frame.leader, frame.rel)))
 
 
 # ------------------------------------------------------------------------- formation

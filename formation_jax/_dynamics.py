@@ -243,6 +243,17 @@ def disturbed_leader_terms(t, leader: Float[ArrayLike, "6"], body: Body, model):
     return terms, kin
 
 
+def rotate(c, x):
+    """c @ x for a 3x3 matrix and a 3-vector, written out: vmapped over followers, a
+    matrix-vector product becomes a batched dot that is several times slower on CPU."""
+    return c[:, 0] * x[0] + c[:, 1] * x[1] + c[:, 2] * x[2]
+
+
+def rotate_back(c, x):
+    """c^T @ x, written out (see `rotate`)."""
+    return c[0] * x[0] + c[1] * x[1] + c[2] * x[2]
+
+
 def disturbed_follower_derivative(t, rel, terms: LeaderTerms, kin: _LeaderKinematics,
                                   body: Body, model) -> Float[Array, "6"]:
     """d/dt of ONE follower's LVLH state with the follower's disturbance `model` (None:
@@ -256,9 +267,9 @@ def disturbed_follower_derivative(t, rel, terms: LeaderTerms, kin: _LeaderKinema
         w_x, w_z = terms.w_x, terms.w_z
         # rho' + w x rho with w = (w_x, 0, w_z): the inertial relative velocity in LVLH.
         v_rel = drho + jnp.stack([-w_z * rho[1], w_z * rho[0] - w_x * rho[2], w_x * rho[1]])
-        r_f = kin.r_eci + kin.c @ rho
-        v_f = kin.v_eci + kin.c @ v_rel
-        a_f = kin.c.T @ model(t, r_f, v_f, DisturbanceFrame(kin.c, kin.leader, rel))
+        r_f = kin.r_eci + rotate(kin.c, rho)
+        v_f = kin.v_eci + rotate(kin.c, v_rel)
+        a_f = rotate_back(kin.c, model(t, r_f, v_f, DisturbanceFrame(kin.c, kin.leader, rel)))
     return follower_derivative(rel, terms, body, a_f - kin.a_lvlh)
 
 
