@@ -19,6 +19,10 @@ if TYPE_CHECKING:
     from ._body import Body as Body
     from ._cache import default_cache_dir as default_cache_dir
     from ._cache import enable_compilation_cache as enable_compilation_cache
+    from ._control import DiscreteControl as DiscreteControl
+    from ._control import control_matrix as control_matrix
+    from ._control import controlled_system as controlled_system
+    from ._control import discretize_control as discretize_control
     from ._conventions import LOCAL_FRAMES as LOCAL_FRAMES
     from ._conventions import local_frame_rotation as local_frame_rotation
     from ._conventions import relative_from_frame as relative_from_frame
@@ -31,6 +35,16 @@ if TYPE_CHECKING:
     from ._design import GeometryError as GeometryError
     from ._design import bounded_pco as bounded_pco
     from ._design import design_bounded as design_bounded
+    from ._disturbance import AbstractDisturbance as AbstractDisturbance
+    from ._disturbance import ConstantThrust as ConstantThrust
+    from ._disturbance import DisturbanceFrame as DisturbanceFrame
+    from ._disturbance import Drag as Drag
+    from ._disturbance import ExponentialDensity as ExponentialDensity
+    from ._disturbance import FeedbackThrust as FeedbackThrust
+    from ._disturbance import FormationDisturbance as FormationDisturbance
+    from ._disturbance import PiecewiseExponentialDensity as PiecewiseExponentialDensity
+    from ._disturbance import PiecewiseThrust as PiecewiseThrust
+    from ._disturbance import ZonalHarmonics as ZonalHarmonics
     from ._drift import Drift as Drift
     from ._drift import FittedGeometry as FittedGeometry
     from ._drift import anomalistic_period as anomalistic_period
@@ -38,6 +52,7 @@ if TYPE_CHECKING:
     from ._drift import trajectory_drift as trajectory_drift
     from ._dynamics import FormationState as FormationState
     from ._dynamics import LeaderTerms as LeaderTerms
+    from ._dynamics import disturbed_formation_field as disturbed_formation_field
     from ._dynamics import follower_derivative as follower_derivative
     from ._dynamics import follower_field as follower_field
     from ._dynamics import formation_field as formation_field
@@ -97,6 +112,9 @@ if TYPE_CHECKING:
     from ._oem import write_oem as write_oem
     from ._propagate import Trajectory as Trajectory
     from ._propagate import propagate as propagate
+    from ._reconfigure import Reconfiguration as Reconfiguration
+    from ._reconfigure import pco_delta_v_lower_bound as pco_delta_v_lower_bound
+    from ._reconfigure import reconfigure as reconfigure
     from ._reference_models import KeplerReference as KeplerReference
     from ._reference_models import SchweighartSedwickParams as SchweighartSedwickParams
     from ._reference_models import hcw_field as hcw_field
