@@ -40,6 +40,7 @@ import optax
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._disturbance import check_disturbance
 from ._drift import (
     Drift,
     _phases,
@@ -138,7 +139,9 @@ def geometry_error(fitted, geometry: RelativeOrbit, shear: ArrayLike = 0.0) -> G
 
 
 @eqx.filter_jit
-def _drift_and_jacobian(p, leader0, rel_guess, ts, vel_scale, projectors, bases, body, rtol):
+def _drift_and_jacobian(
+    p, leader0, rel_guess, ts, vel_scale, projectors, bases, body, disturbance, rtol
+):
     """`Drift` of the followers for velocity corrections `p` (N, 3), and the
     derivatives (3, N) of their along-track drifts with respect to each follower's own
     corrections.
@@ -151,7 +154,8 @@ def _drift_and_jacobian(p, leader0, rel_guess, ts, vel_scale, projectors, bases,
     def relative(q):
         rel0 = rel_guess.at[:, 3:].add(vel_scale * q)
         traj = propagate(
-            leader0, rel0, ts, body=body, rtol=rtol, step_to_outputs=False, adjoint="forward"
+            leader0, rel0, ts, body=body, rtol=rtol, step_to_outputs=False, adjoint="forward",
+            disturbance=disturbance,
         )
         return traj.relative
 
@@ -208,6 +212,17 @@ def _split(d_check, n_f):
     return before, jax.tree_util.tree_map(pick, before, after), better
 
 
+def _stacked_twice(disturbance):
+    """The same disturbance for the check's followers, the guesses then the designs."""
+    if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
+        return disturbance
+    followers = jax.tree_util.tree_map_with_path(
+        lambda path, x: jnp.concatenate([x, x]) if disturbance._batched(path, x) else x,
+        disturbance.followers,
+    )
+    return eqx.tree_at(lambda d: d.followers, disturbance, followers)
+
+
 def _grid(n_orbits, per_orbit, period, dtype):
     n = int(round(n_orbits * per_orbit))
     return jnp.linspace(0.0, n * period / per_orbit, n + 1, dtype=dtype)
@@ -225,6 +240,7 @@ def design_bounded(
     max_iterations: int = 20,
     tolerance: float = 1e-8,
     check_factor: float = 10,
+    disturbance=None,
     progress: bool = False,
 ) -> DesignResult:
     """Initial conditions for a bounded formation in the full nonlinear J2 model.
@@ -250,6 +266,14 @@ def design_bounded(
     - `check_factor`: the design and the guess are then propagated over this many times
       the horizon at the default tolerances and measured again (`drift_before`,
       `drift_after`); the better of the two is returned for each follower.
+    - `disturbance`: `None` (J2 only), a disturbance model or a `FormationDisturbance`
+      (see `propagate`), acting in the loop and in the check: the design then removes
+      the along-track drift under those forces too, as far as initial velocities can
+      (a secular decay such as differential drag cannot be cancelled this way). The
+      drift is then still measured with the J2 secular phases, which is not verified
+      against a disturbed truth: with J3-J6 at 700 km, 45 deg, e = 0.001 the design's
+      report was ~1e-5 m/orbit while an ECI J2-J6 truth gave 0.017 m/orbit over 30
+      orbits (0.056 for the J2-only design).
     - `progress`: print the drift at each iteration.
 
     **Returns:** a `DesignResult`; `drift_after.cross_track` is the drift that an
@@ -278,7 +302,9 @@ def design_bounded(
     # An array, not a Python float: filter_jit would make a float static and recompile
     # the kernel for every leader.
     vel_scale = jnp.asarray(_DRIFT_SCALE * n / (6 * np.pi), dtype=rel_guess.dtype)
-    kernel_args = (leader0, rel_guess2, ts, vel_scale, projectors, bases, body)
+    n_f = rel_guess2.shape[0]
+    disturbance = check_disturbance(disturbance, n_f, (0.0, float(ts[-1])))
+    kernel_args = (leader0, rel_guess2, ts, vel_scale, projectors, bases, body, disturbance)
 
     def evaluate(p):
         drift_now, jac = _drift_and_jacobian(p, *kernel_args, float(rtol))
@@ -312,9 +338,11 @@ def design_bounded(
     # The check: guess and design together, over a long horizon, default tolerances.
     check_orbits = float(check_factor) * float(n_orbits)
     ts_check = _grid(check_orbits, per_orbit, period, rel_guess.dtype)
-    traj = propagate(leader0, jnp.concatenate([rel_guess2, rel_opt]), ts_check, body=body)
+    traj = propagate(
+        leader0, jnp.concatenate([rel_guess2, rel_opt]), ts_check, body=body,
+        disturbance=_stacked_twice(disturbance),
+    )
     d_check = trajectory_drift(traj, body, harmonics=harmonics)
-    n_f = rel_guess2.shape[0]
     before, after, better = _split(d_check, n_f)
     improved = bool(jnp.all(better))
     if not improved:

@@ -25,11 +25,11 @@ def leader_rv(alt_km, e, inc_deg, raan_deg=30.0, argp_deg=60.0, nu_deg=0.0):
     return ref.kepler_to_eci(a, e, inc_deg * d, raan_deg * d, argp_deg * d, nu_deg * d)
 
 
-def _solve(r_l, v_l, dr, dv, t_end, rtol):
+def _solve(r_l, v_l, dr, dv, t_end, rtol, accel=ref.j2_accel):
     def f(t, s):
         rl, d = s[:3], s[6:9]
-        al = ref.j2_accel(rl)
-        return np.concatenate([s[3:6], al, s[9:12], ref.j2_accel(rl + d) - al])
+        al = accel(rl)
+        return np.concatenate([s[3:6], al, s[9:12], accel(rl + d) - al])
 
     atol = np.array([1e-12] * 3 + [1e-15] * 3 + [1e-12] * 3 + [1e-15] * 3)
     sol = solve_ivp(
@@ -104,9 +104,10 @@ def _in_plane_period(sol, t_end, p_kepler, e):
     return 2 * np.pi / w
 
 
-def along_track_truth(r_l, v_l, rel0, n_orbits, rtol=1e-12, nodes=None):
+def along_track_truth(r_l, v_l, rel0, n_orbits, rtol=1e-12, nodes=None, accel=ref.j2_accel):
     """Orbit means of the along-track position of each follower `rel0` (N, 6) over
-    `n_orbits` in-plane periods, and first-orbit geometry.
+    `n_orbits` in-plane periods, and first-orbit geometry. `accel(r)` is the ECI gravity
+    acceleration of position-only forces (default J2).
 
     Returns dict(drift m/orbit (N,), excursion m (N,), means km (n_orbits, N),
     period s, geometry: list of dicts with first-orbit amplitudes (km) and phases of
@@ -124,7 +125,7 @@ def along_track_truth(r_l, v_l, rel0, n_orbits, rtol=1e-12, nodes=None):
     out = dict(drift=[], excursion=[], means=[], geometry=[], period=[])
     for row in rel0:
         dr, dv = ref.eci_from_lvlh(r_l, v_l, row[None])
-        sol = _solve(r_l, v_l, dr[0] - r_l, dv[0] - v_l, t_end, rtol)
+        sol = _solve(r_l, v_l, dr[0] - r_l, dv[0] - v_l, t_end, rtol, accel)
         period = _in_plane_period(sol, n_orbits * p_kep, p_kep, e)
         starts = period * np.arange(n_orbits)
         t = (starts[:, None] + 0.5 * period * (gx[None] + 1)).ravel()

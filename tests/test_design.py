@@ -314,3 +314,27 @@ def test_design_holds_over_100_orbits_in_truth(case):
         wrap = lambda x: np.angle(np.exp(1j * x))  # noqa: E731
         assert abs(wrap(g["x_phase"] - phase * DEG)) < 0.02
         assert abs(wrap(g["z_phase"] - phase * DEG)) < 0.02
+
+
+@pytest.mark.slow
+def test_design_under_zonal_harmonics_holds_in_a_j2_j6_truth():
+    """With `disturbance=fj.ZonalHarmonics()` the design removes most of the drift that
+    J3-J6 add (which a J2-only design leaves), checked in an ECI truth with J2..J6.
+
+    Measured: J2-only design +0.056 m/orbit, zonal design -0.017 m/orbit in the truth over
+    30 orbits, while the library's own check reports ~1e-5 m/orbit for the zonal design:
+    its measure uses J2 secular phases, and J3's long-period motion of the leader's
+    eccentricity (comparable to e = 0.001 here) is not in it. The report is therefore not
+    asserted against the truth for disturbed designs (see design_bounded's docstring)."""
+    r, v = leader_rv(700.0, 0.001, 45.0, 30.0, 60.0, 10.0)
+    leader0 = fj.leader_from_eci(jnp.asarray(r), jnp.asarray(v))
+    geom = pco(1.0, 0.3)
+    j2_only = design_bounded(leader0, geom, n_orbits=5, check_factor=4)
+    zonal = design_bounded(leader0, geom, n_orbits=5, check_factor=4,
+                           disturbance=fj.ZonalHarmonics())
+    t = along_track_truth(
+        r, v, np.stack([np.asarray(j2_only.rel0), np.asarray(zonal.rel0)]), 30,
+        accel=lambda x: ref.j2_accel(x) + ref.zonal_accel(x),
+    )
+    assert abs(t["drift"][0]) > 0.02, t["drift"]  # J3-J6 matter at this level
+    assert abs(t["drift"][1]) <= abs(t["drift"][0]) / 3, t["drift"]
