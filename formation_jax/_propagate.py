@@ -76,6 +76,21 @@ class _FormationNorm(eqx.Module):
 
     leader_scale: Array
     relative_scale: Array
+    # Kept to rebuild `relative_scale` from a follower's current separation.
+    rtol: Array | float = 0.0
+    atol: Array | float = 0.0
+    mean_motion: Array | float = 0.0
+
+    def at_state(self, y0: FormationState, y1: FormationState) -> "_FormationNorm":
+        sep = jnp.maximum(
+            jnp.linalg.norm(y0.relative[:3], axis=0), jnp.linalg.norm(y1.relative[:3], axis=0)
+        )
+        relative_scale = _relative_scale(sep, self.rtol, self.atol, self.mean_motion)
+        leader = jnp.where(y0.leader[0] > y1.leader[0], y0.leader, y1.leader)
+        leader_scale = leader_error_scale(leader, self.rtol)
+        return eqx.tree_at(
+            lambda s: (s.leader_scale, s.relative_scale), self, (leader_scale, relative_scale)
+        )
 
     def __call__(self, err: FormationState):
         leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
@@ -90,10 +105,55 @@ def leader_error_scale(leader0, rtol):
     return rtol * jnp.stack([r, h / r, h, one, one, one])
 
 
+class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
+    """PID control whose error scales are taken from the current state of each step.
+
+    With the scale fixed at t0, an orbit started at perigee measures its apogee errors
+    against the perigee radius: at e = 0.999 that is ~2000x too strict and the solve
+    grinds through max_steps; likewise a follower's separation, which grows ~2000-fold
+    from perigee to apogee there (that, measured, is what costs the steps). Each step
+    here rebuilds the scales from the step's end with the larger leader radius: through
+    `norm.at_state(y0, y1)` where the norm has it, else by rescaling
+    `norm.leader_scale` (with `norm.rtol`). The initial step selection keeps the scales
+    of the initial state.
+    """
+
+    controller: diffrax.PIDController
+    rtol: float = 0.0
+    atol: float = 1.0
+
+    @property
+    def norm(self):
+        return self.controller.norm
+
+    def wrap(self, direction):
+        return eqx.tree_at(lambda s: s.controller, self, self.controller.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        return self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
+                        controller_state):
+        norm = self.controller.norm
+        if hasattr(norm, "at_state"):
+            norm = norm.at_state(y0, y1_candidate)
+        else:
+            leader = jnp.where(y0.leader[0] > y1_candidate.leader[0], y0.leader,
+                               y1_candidate.leader)
+            norm = eqx.tree_at(lambda n: n.leader_scale, norm,
+                               leader_error_scale(leader, norm.rtol))
+        controller = eqx.tree_at(lambda c: c.norm, self.controller, norm)
+        return controller.adapt_step_size(t0, t1, y0, y1_candidate, args, y_error,
+                                          error_order, controller_state)
+
+
 def step_controller(norm, ts, step_to_outputs):
     """PID control on `norm` of the raw error (atol=1, rtol=0 hand it over unscaled; the
-    norm applies each satellite's own scales), optionally ending steps on `ts`."""
-    controller = diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm)
+    norm applies each satellite's own scales, the leader's from its current state),
+    optionally ending steps on `ts`."""
+    controller = _CurrentStateScales(
+        diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm)
+    )
     if step_to_outputs:
         # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
         # alone costs millimetres. Ending steps on the output times avoids it.
@@ -101,15 +161,25 @@ def step_controller(norm, ts, step_to_outputs):
     return controller
 
 
-def _error_scales(leader0, rel0, body, rtol, atol):
-    leader_scale = leader_error_scale(leader0, rtol)
+# Followers are controlled at half of rtol relative to their current separation: an
+# error made where the separation is large (apogee) is carried to where it is small
+# (perigee). At e = 0.74 and 50 km the default then holds 1 mm with a margin (1.1 mm with
+# the full rtol); LEO step counts do not change (the leader limits the step there).
+_FOLLOWER_RTOL_FRACTION = 0.5
+
+
+def _relative_scale(sep, rtol, atol, n):
     # Follower velocities are scaled by the mean motion: a velocity error dv shifts the
     # follower's semi-major axis and so grows into along-track drift ~ dv / n per orbit.
+    pos = _FOLLOWER_RTOL_FRACTION * rtol * sep + atol
+    return jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=0)
+
+
+def _error_scales(leader0, rel0, body, rtol, atol):
+    leader_scale = leader_error_scale(leader0, rtol)
     n = leader_mean_motion(leader0, body)
     sep = jnp.linalg.norm(rel0[:, :3], axis=-1)
-    pos = rtol * sep + atol
-    relative_scale = jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=0)
-    return leader_scale, relative_scale
+    return leader_scale, _relative_scale(sep, rtol, atol, n)
 
 
 def _adjoint(adjoint):
@@ -128,8 +198,9 @@ def _adjoint(adjoint):
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
                      progress_meter, dt0, step_to_outputs):
     leader_scale, relative_scale = _error_scales(leader0, rel0, body, rtol, atol)
+    n = leader_mean_motion(leader0, body)
     controller = step_controller(
-        _FormationNorm(leader_scale, relative_scale), ts, step_to_outputs
+        _FormationNorm(leader_scale, relative_scale, rtol, atol, n), ts, step_to_outputs
     )
     # Followers are stored (6, N) inside the solve: each state component is then
     # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
