@@ -19,6 +19,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._body import EARTH, Body
 from ._propagate import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL
 from ._sensitivity import StateTransition, StateTransitionTensors, state_transition_tensors, stm
+from ._validate import check_covariance
 
 
 class CovariancePrediction(eqx.Module):
@@ -40,7 +41,7 @@ def _check_cov(cov, name, shapes):
     cov = jnp.asarray(cov)
     if cov.shape not in shapes:
         raise ValueError(f"{name} must have shape {' or '.join(map(str, shapes))}, got {cov.shape}")
-    return cov
+    return check_covariance(cov, name)
 
 
 def _initial_cov(leader_cov, rel_cov, n, single, wrt):
@@ -149,6 +150,10 @@ def predict_covariance(
     """
     if leader_cov is None and rel_cov is None:
         raise ValueError("give leader_cov and/or rel_cov")
+    # Values first, so that a bad covariance costs no solve.
+    for cov, name in ((leader_cov, "leader_cov"), (rel_cov, "rel_cov")):
+        if cov is not None:
+            check_covariance(jnp.asarray(cov), name)
     opts = dict(body=body, rtol=rtol, atol=atol, solver=solver, max_steps=max_steps, dt0=dt0)
     if order == 1:
         tr = stm(leader0, rel0, ts, wrt_leader=leader_cov is not None, **opts)

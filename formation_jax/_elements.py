@@ -4,7 +4,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._frames import _orbit_angles, _traced, lvlh_to_eci_matrix
+from ._frames import _orbit_angles, _traced, check_not_rectilinear, lvlh_to_eci_matrix
 from ._validate import check_last_axis, require, require_finite
 
 
@@ -27,6 +27,14 @@ def _check_elements(a, e, inc, body):
         shown=rp,
     )
     return a, e, inc
+
+
+def _check_angles(raan, argp, nu):
+    return (
+        require_finite(raan, "right ascension of the node raan"),
+        require_finite(argp, "argument of perigee argp"),
+        require_finite(nu, "true anomaly nu"),
+    )
 
 
 def _elements_to_plane(a, e, nu, mu):
@@ -56,12 +64,13 @@ def elements_to_eci(
     **Returns:** `(r, v)`, km and km/s, each `(*batch, 3)`.
 
     Raises `ValueError` for e outside [0, 1), a <= 0, a perigee inside the body, or
-    non-finite values.
+    non-finite values of any argument.
     """
     a, e, i, raan, argp, nu = jnp.broadcast_arrays(
         *(jnp.asarray(x) for x in (a, e, i, raan, argp, nu))
     )
     a, e, i = _check_elements(a, e, i, body)
+    raan, argp, nu = _check_angles(raan, argp, nu)
     r, v_r, v_t = _elements_to_plane(a, e, nu, body.mu)
     c = lvlh_to_eci_matrix(raan, i, argp + nu)
     # Radial and along-track unit vectors are the first two LVLH columns.
@@ -79,6 +88,9 @@ def eci_to_elements(
     **Returns:** `(a, e, i, raan, argp, nu)`, each `(*batch)`; km and rad. For
     equatorial orbits the node, and for circular orbits the perigee, are undefined:
     some direction is returned such that `elements_to_eci` reproduces the state.
+
+    Raises `ValueError` for a rectilinear state (v = 0 or parallel to r), which has no
+    orbit plane.
     """
     r, v = jnp.asarray(r), jnp.asarray(v)
     check_last_axis(r, 3, "r")
@@ -88,6 +100,7 @@ def eci_to_elements(
     mu = body.mu
     rn = jnp.linalg.norm(r, axis=-1)
     r = require(r, rn <= 0, "position norm |r| must be > 0 km", shown=rn)
+    v = check_not_rectilinear(r, v, "v")
     raan, inc, u, h = _orbit_angles(r, v)
     rv = jnp.sum(r * v, -1)
     e_cos = h**2 / (mu * rn) - 1
@@ -116,6 +129,7 @@ def leader_from_elements(
         *(jnp.asarray(x) for x in (a, e, i, raan, argp, nu))
     )
     a, e, i = _check_elements(a, e, i, body)
+    raan, argp, nu = _check_angles(raan, argp, nu)
     r, v_r, v_t = _elements_to_plane(a, e, nu, body.mu)
     return jnp.stack([r, v_r, r * v_t, raan, i, argp + nu], axis=-1)
 

@@ -64,6 +64,9 @@ def leader_from_eci(
 
     **Returns:** `(*batch, 6)`: radius km, radial velocity km/s, specific angular
     momentum km^2/s, raan rad, inclination rad, argument of latitude rad in (-pi, pi].
+
+    Raises `ValueError` for a non-finite or zero `r`, or a rectilinear state (v = 0 or
+    parallel to r).
     """
     del body
     r, v = jnp.asarray(r), jnp.asarray(v)
@@ -73,9 +76,26 @@ def leader_from_eci(
     v = require_finite(v, "v")
     rn = jnp.linalg.norm(r, axis=-1)
     r = require(r, rn <= 0, "position norm |r| must be > 0 km", shown=rn)
+    v = check_not_rectilinear(r, v, "v")
     raan, inc, theta, h = _orbit_angles(r, v)
     vx = jnp.sum(r * v, -1) / rn
     return jnp.stack([rn, vx, h, raan, inc, theta], axis=-1)
+
+
+def check_not_rectilinear(r, v, name: str = "v"):
+    """Reject a velocity that is zero or (within 1e-9 rad) parallel to the position: such
+    a state has no orbit plane, and its orbit falls through the centre."""
+    xp = array_namespace(r, v)
+    r_, v_ = (host_values(r), host_values(v)) if xp is np else (r, v)
+    h = xp.linalg.norm(xp.cross(r_, v_), axis=-1)
+    rv = xp.linalg.norm(r_, axis=-1) * xp.linalg.norm(v_, axis=-1)
+    return require(
+        v,
+        h <= 1e-9 * rv,
+        f"{name}: the orbit is rectilinear (velocity zero or along the position), "
+        "angular momentum |r x v| must be > 0 km^2/s",
+        shown=h,
+    )
 
 
 def check_leader(leader, body: Body, name: str = "leader"):

@@ -12,12 +12,18 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._body import EARTH, Body
+from ._body import EARTH, Body, check_body
 from ._dynamics import leader_derivative, leader_terms
 from ._elements import leader_mean_motion
 from ._frames import check_leader
 from ._propagate import _adjoint, check_times, leader_error_scale, step_controller
-from ._validate import warn_if_low_precision
+from ._validate import (
+    check_dt0,
+    check_max_steps,
+    check_rtol,
+    floor_tolerances,
+    warn_if_low_precision,
+)
 
 
 def system_matrix(leader: Float[ArrayLike, "6"], body: Body = EARTH) -> Float[Array, "6 6"]:
@@ -203,20 +209,21 @@ def linear_stm(
 
     **Returns:** a `LinearSTM` with `stm` of shape `(T, 6, 6)`.
     """
+    rtol, max_steps, dt0 = check_rtol(rtol), check_max_steps(max_steps), check_dt0(dt0)
+    adjoint = _adjoint(adjoint)
+    body = check_body(body)
     leader0 = jnp.asarray(leader0)
     if leader0.shape != (6,):
         raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
     warn_if_low_precision(leader0, "leader0")
     leader0 = check_leader(leader0, body, "leader0")
     ts = check_times(ts)
-    rtol = float(rtol)
-    if not rtol > 0:
-        raise ValueError(f"rtol must be > 0, got {rtol}")
     dtype = jnp.result_type(leader0, ts)
+    rtol, _ = floor_tolerances(dtype, rtol, 0.0)
     leader0, ts = leader0.astype(dtype), ts.astype(dtype)
     solver = diffrax.Dopri8() if solver is None else solver
     ts_out, leader, stm, num_steps, result = _solve_stm(
-        leader0, ts, body, rtol, solver, max_steps, _adjoint(adjoint), throw,
+        leader0, ts, body, rtol, solver, max_steps, adjoint, throw,
         progress_meter or diffrax.NoProgressMeter(), dt0, bool(step_to_outputs),
     )
     return LinearSTM(ts_out, leader, stm, num_steps, result)

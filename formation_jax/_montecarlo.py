@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
-from ._body import EARTH, Body
+from ._body import EARTH, Body, check_body
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
 from ._propagate import (
@@ -30,6 +30,7 @@ from ._propagate import (
     check_times,
     propagate,
 )
+from ._validate import check_atol, check_dt0, check_max_steps, check_rtol
 
 # Failure codes are bit flags: one sample may fail for several reasons.
 FAIL_INPUT = 1  # sampled initial state invalid: non-finite, not an elliptic orbit
@@ -156,6 +157,44 @@ def gaussian_sampler(
     body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
     return GaussianSampler(cast(leader0), cast(rel0), cast(leader_root), cast(element_root),
                            cast(rel_root), body)
+
+
+def _check_sampler(sampler, key, rel_shape):
+    """Trace `sampler` once, abstractly (no computation), so that a sampler that is not
+    JAX-traceable or returns the wrong shapes fails here with a message, not deep in the
+    compiled chunk."""
+    if not callable(sampler):
+        raise ValueError(f"sampler must be a callable sampler(key, index), got {sampler!r}")
+    try:
+        out = jax.eval_shape(sampler, key, jnp.zeros((), jnp.int32))
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerBoolConversionError,
+            jax.errors.TracerArrayConversionError, jax.errors.TracerIntegerConversionError
+            ) as err:
+        raise ValueError(
+            "sampler must be JAX-traceable: monte_carlo calls sampler(key, index) inside "
+            "jit and vmap, with `index` a traced int32 and `key` a traced key, so it cannot "
+            "use their values in Python control flow, numpy or int(): use jax.numpy and "
+            f"jax.random instead. Tracing it raised {type(err).__name__}: "
+            f"{str(err).splitlines()[0]}"
+        ) from err
+    n = rel_shape[0]
+    ok = (
+        isinstance(out, tuple | list)
+        and len(out) == 2
+        and all(hasattr(x, "shape") for x in out)
+    )
+    if not ok:
+        raise ValueError(
+            "sampler(key, index) must return a pair (leader (6,), rel (N, 6)), got "
+            f"{jax.tree.map(lambda x: getattr(x, 'shape', x), out)}"
+        )
+    leader_shape, rel_out = tuple(out[0].shape), tuple(out[1].shape)
+    rel_ok = rel_out == (n, 6) or (n == 1 and rel_out == (6,))
+    if leader_shape != (6,) or not rel_ok:
+        raise ValueError(
+            f"sampler(key, index) must return (leader (6,), rel ({n}, 6)), matching rel0; "
+            f"got shapes {leader_shape} and {rel_out}"
+        )
 
 
 # ---------------------------------------------------------------------- per sample
@@ -457,6 +496,9 @@ def monte_carlo(
 
     **Returns:** a `MonteCarloResult`.
     """
+    rtol, atol = check_rtol(rtol), check_atol(atol)
+    max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
+    body = check_body(body)
     leader0 = jnp.asarray(leader0)
     if leader0.shape != (6,):
         raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
@@ -481,6 +523,8 @@ def monte_carlo(
                                    leader_element_cov=leader_element_cov, body=body)
     elif any(c is not None for c in dispersions):
         raise ValueError("give either a sampler or covariances, not both")
+    else:
+        _check_sampler(sampler, key, rel0.shape)
 
     dtype = jnp.result_type(leader0, rel0, ts, float)
     leader0, rel0, ts = (x.astype(dtype) for x in (leader0, rel0, ts))

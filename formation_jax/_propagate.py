@@ -1,22 +1,29 @@
 """Propagation of a leader and its followers with diffrax."""
 
+import contextlib
 import functools
 from typing import Literal
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._body import EARTH, Body
+from ._body import EARTH, Body, check_body
 from ._dynamics import FormationState, formation_field
 from ._elements import leader_mean_motion
 from ._frames import check_leader
 from ._relative import eci_from_relative
 from ._validate import (
     array_namespace,
+    check_atol,
+    check_dt0,
     check_last_axis,
+    check_max_steps,
+    check_rtol,
+    floor_tolerances,
     host_values,
     require,
     require_finite,
@@ -43,6 +50,14 @@ class Trajectory(eqx.Module):
     - `num_steps`: accepted solver steps (scalar int).
     - `result`: a `diffrax.RESULTS` value; `diffrax.RESULTS.successful` unless the
       solve failed and `throw=False` was passed.
+    - `surface_time`: per follower, `(*N)`, the time (s) at which it first went below the
+      body's surface, `inf` if it never did (see `below_surface`).
+    - `leader_surface_time`: the same for the leader (scalar).
+
+    Surface crossings are found from the output times: the time is interpolated
+    linearly in altitude between the last output above the surface and the first below
+    it. A dip between two outputs is not seen, so use outputs fine enough to resolve the
+    passes that matter.
     """
 
     ts: Float[Array, " T"]
@@ -50,11 +65,19 @@ class Trajectory(eqx.Module):
     relative: Float[Array, "T *N 6"]  # noqa: F821
     num_steps: Int[Array, ""]
     result: diffrax.RESULTS
+    surface_time: Float[Array, "*N"] | None = None  # noqa: F821
+    leader_surface_time: Float[Array, ""] | None = None
 
     @property
     def succeeded(self):
         """Boolean array: True where the solve reached the final time."""
         return self.result == diffrax.RESULTS.successful
+
+    @property
+    def below_surface(self):
+        """Boolean `(*N)`: True for each follower that went below the body's surface at
+        an output time, or whose leader did."""
+        return jnp.isfinite(self.surface_time) | jnp.isfinite(self.leader_surface_time)
 
     def separation(self) -> Float[Array, "T *N"]:  # noqa: F821
         """Distance of each follower from the leader, km."""
@@ -220,7 +243,71 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         progress_meter=progress_meter,
     )
     relative = jnp.swapaxes(sol.ys.relative, -1, -2)
-    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result
+    surface = surface_times(sol.ts, sol.ys.leader, relative, body.radius)
+    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result, surface
+
+
+def _first_below(ts, radius_t, body_radius):
+    """First time at which radius_t (T, ...) drops to the body's radius, interpolated
+    linearly in altitude from the previous output; inf where it never does."""
+    alt = radius_t - body_radius
+    below = alt <= 0
+    k = jnp.argmax(below, axis=0)
+    hit = jnp.any(below, axis=0)
+    prev = jnp.maximum(k - 1, 0)
+    a0 = jnp.take_along_axis(alt, prev[None], axis=0)[0]
+    a1 = jnp.take_along_axis(alt, k[None], axis=0)[0]
+    t0, t1 = ts[prev], ts[k]
+    frac = jnp.where(a0 > a1, a0 / jnp.where(a0 > a1, a0 - a1, 1.0), 0.0)
+    t = jnp.where(k > 0, t0 + jnp.clip(frac, 0.0, 1.0) * (t1 - t0), t1)
+    return jnp.where(hit, t, jnp.inf)
+
+
+def surface_times(ts, leader, relative, body_radius):
+    """(per-follower, leader) first times below the surface; `relative` is (T, N, 6)."""
+    r_l = leader[:, 0]
+    r_f = jnp.sqrt(
+        (r_l[:, None] + relative[..., 0]) ** 2 + relative[..., 1] ** 2 + relative[..., 2] ** 2
+    )
+    return _first_below(ts, r_f, body_radius), _first_below(ts, r_l, body_radius)
+
+
+_surface_times = jax.jit(surface_times)
+
+
+def _raise_if_below_surface(traj: "Trajectory", body: Body):
+    t_f, t_l = traj.surface_time, traj.leader_surface_time
+    if isinstance(t_f, jax.core.Tracer) or isinstance(t_l, jax.core.Tracer):
+        hit = jnp.any(jnp.isfinite(t_f)) | jnp.isfinite(t_l)
+        return eqx.tree_at(
+            lambda t: t.relative,
+            traj,
+            eqx.error_if(
+                traj.relative,
+                hit,
+                "propagate: a follower or the leader went below the body's surface during "
+                "the run (pass throw=False to get the trajectory, with "
+                "Trajectory.surface_time)",
+            ),
+        )
+    t_f, t_l = np.atleast_1d(np.asarray(t_f)), float(np.asarray(t_l))
+    radius = "" if isinstance(body.radius, jax.core.Tracer) else f" {float(body.radius):.6g} km"
+    if np.isfinite(t_l):
+        raise eqx.EquinoxRuntimeError(
+            f"propagate: the leader went below the body's surface{radius} at "
+            f"t = {t_l:.6g} s (from the output times). Pass throw=False to get the "
+            "trajectory, with Trajectory.surface_time and leader_surface_time."
+        )
+    hit = np.flatnonzero(np.isfinite(t_f))
+    if hit.size:
+        which = ", ".join(f"follower {int(j)} at t = {t_f[j]:.6g} s" for j in hit[:5])
+        more = f" (and {hit.size - 5} more)" if hit.size > 5 else ""
+        raise eqx.EquinoxRuntimeError(
+            f"propagate: {which}{more} went below the body's surface{radius}; "
+            "times from the output times. Pass throw=False to get the trajectory, with "
+            "Trajectory.surface_time."
+        )
+    return traj
 
 
 def check_times(ts):
@@ -245,6 +332,30 @@ def check_relative(rel0, leader0, body, name="rel0"):
     r_f = xp.sqrt((r + vals[..., 0]) ** 2 + vals[..., 1] ** 2 + vals[..., 2] ** 2)
     vals = require(
         vals, r_f <= body.radius, f"{name}: follower is inside the body, radius r_j (km)", shown=r_f
+    )
+    # A follower at rest in ECI (or moving radially) falls through the centre, where the
+    # field is singular: the solve would grind to max_steps. Its ECI state in LVLH axes:
+    # r_f = (r + x, y, z), v_f = (vx, h / r, 0) + rho' + w x rho.
+    xp = array_namespace(vals, leader0, body.mu, body.radius, body.j2)
+    lead = host_values(leader0) if xp is np else leader0
+    r, vx, h, inc, theta = lead[0], lead[1], lead[2], lead[4], lead[5]
+    w_z = h / r**2
+    w_x = -body.k_j2 * xp.sin(2 * inc) * xp.sin(theta) / (h * r**3)
+    x, y, z, dx, dy, dz = (vals[..., k] for k in range(6))
+    pos = xp.stack([r + x, y, z], axis=-1)
+    vel = xp.stack([vx + dx - w_z * y, h / r + dy + w_z * x - w_x * z, dz + w_x * y], axis=-1)
+    h_f = xp.linalg.norm(xp.cross(pos, vel), axis=-1)
+    # Relative to |r_j| times the leader's speed too, so that an ECI velocity that is
+    # zero up to rounding (a few 1e-16 km/s) still counts as zero.
+    speed = xp.linalg.norm(vel, axis=-1) + xp.hypot(vx, h / r)
+    bound = 1e-9 * xp.linalg.norm(pos, axis=-1) * speed
+    vals = require(
+        vals,
+        h_f <= bound,
+        f"{name}: the follower's ECI orbit is rectilinear (ECI velocity zero or along its "
+        "position, so it falls through the centre); its angular momentum |r_j x v_j| must "
+        "be > 0 km^2/s",
+        shown=h_f,
     )
     return rel0 if xp is np else vals
 
@@ -283,16 +394,24 @@ def propagate(
       follower's per-step error relative to its own separation (see `linear_stm`) and
       `atol` is unused, since a linear model has no separation scale.
     - `body`: central body constants; differentiable.
-    - `rtol`: relative accuracy of each step, for the leader relative to its orbit (r,
-      v, h, 1 rad) and for each follower relative to its own initial separation.
-    - `atol`: floor on each follower's per-step position error, km (velocities use the
-      same times the mean motion).
+    - `rtol`: relative accuracy of each step, 0 < rtol < 1: for the leader relative to
+      its current orbit (r, v, h, 1 rad), for each follower relative to half its current
+      separation. Scaling on the current state keeps highly eccentric orbits cheap
+      from any starting point.
+    - `atol`: floor on each follower's per-step position error, km, >= 0 (velocities
+      use the same times the mean motion); 0 only if no follower starts at the leader.
     - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
-    - `max_steps`: the solve fails (see `throw`) if it needs more steps.
+    - `max_steps`: a positive integer; the solve fails (see `throw`) if it needs more
+      steps.
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
       `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`.
-    - `throw`: raise if the solve fails. With `throw=False` a failed solve returns a
-      trajectory whose `result` says so (its states after the failure are not valid).
+      `jax.jacfwd` at the default raises a `TypeError` saying to pass
+      `adjoint="forward"`.
+    - `throw`: raise if the solve fails or a satellite goes below the body's surface at
+      an output time (`equinox.EquinoxRuntimeError`, naming the follower and the time).
+      With `throw=False` the trajectory is returned: `result` says whether the solve
+      failed (its states after a failure are not valid), `surface_time` and
+      `below_surface` whether and when each follower went below the surface.
     - `progress_meter`: e.g. `diffrax.TqdmProgressMeter()` for long runs.
     - `dt0`: initial step, s; chosen automatically by default.
     - `step_to_outputs`: end solver steps exactly on the output times (default), so every
@@ -302,12 +421,28 @@ def propagate(
 
     **Returns:** a `Trajectory`.
 
+    **Errors.** Every argument is checked before anything is compiled: a bad option or
+    a bad concrete value raises `ValueError` naming the argument, the value and the
+    valid range (for arrays, also the index). Values traced by a user's `jit`, `vmap`
+    or `grad` cannot be quoted; they are checked with `equinox.error_if`, which raises
+    `equinox.EquinoxRuntimeError` with the same description when the computation runs
+    (under `jax.jit`, JAX may wrap it in its own runtime error carrying that text).
+
+    **float32** inputs warn (`LowPrecisionWarning`, with the error to expect: ~2 % of
+    the separation per orbit) and the tolerances are raised to at least rtol = 1e-5 and
+    atol = 1e-8 km, the most float32 can resolve, so the solver does not grind.
+
     The solve is jit-compiled here; repeated calls with the same shapes, dtypes and
     static options do not recompile. It is differentiable in `leader0`, `rel0` and
     `body` and may be vmapped over scenarios.
     """
     if model not in ("nonlinear", "linear"):
         raise ValueError(f"model must be 'nonlinear' or 'linear', got {model!r}")
+    # Options first: all are host values, so a bad one costs no tracing or compilation.
+    rtol, atol = check_rtol(rtol), check_atol(atol)
+    max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
+    adjoint_ = _adjoint(adjoint)
+    body = check_body(body)
     leader0 = jnp.asarray(leader0)
     rel0 = jnp.asarray(rel0)
     if leader0.shape != (6,):
@@ -319,7 +454,10 @@ def propagate(
     ts = check_times(ts)
     single = rel0.ndim == 1
     rel = rel0[None] if single else rel0
+    if model == "nonlinear" and atol == 0.0:
+        rel = _check_separation_for_zero_atol(rel)
     dtype = jnp.result_type(leader0, rel, ts)
+    rtol, atol = floor_tolerances(dtype, rtol, atol)
     # Casting also drops weak types, which would otherwise give filter_jit a new
     # signature; arrays that are already strongly typed in `dtype` skip the dispatch.
     leader0, rel, ts = (
@@ -327,22 +465,51 @@ def propagate(
         for x in (leader0, rel, ts)
     )
     solver = diffrax.Dopri8() if solver is None else solver
-    if model == "linear":
-        from ._linear import _apply_stm, _solve_stm  # _linear imports this module
+    meter = progress_meter or diffrax.NoProgressMeter()
+    with _forward_mode_hint(adjoint):
+        if model == "linear":
+            from ._linear import _apply_stm, _solve_stm  # _linear imports this module
 
-        ts_out, leader, stm, num_steps, result = _solve_stm(
-            leader0, ts, body, float(rtol), solver, max_steps, _adjoint(adjoint), throw,
-            progress_meter or diffrax.NoProgressMeter(), dt0, bool(step_to_outputs),
-        )
-        relative = _apply_stm(stm, rel)
-        if single:
-            relative = relative[:, 0]
-        return Trajectory(ts_out, leader, relative, num_steps, result)
-    ts_out, leader, relative, num_steps, result = _solve_nonlinear(
-        leader0, rel, ts, body, float(rtol), float(atol), solver, max_steps,
-        _adjoint(adjoint), throw, progress_meter or diffrax.NoProgressMeter(), dt0,
-        bool(step_to_outputs),
-    )
+            ts_out, leader, stm, num_steps, result = _solve_stm(
+                leader0, ts, body, rtol, solver, max_steps, adjoint_, throw, meter, dt0,
+                bool(step_to_outputs),
+            )
+            relative = _apply_stm(stm, rel)
+            t_f, t_l = _surface_times(ts_out, leader, relative, body.radius)
+        else:
+            ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
+                leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_, throw,
+                meter, dt0, bool(step_to_outputs),
+            )
     if single:
-        relative = relative[:, 0]
-    return Trajectory(ts_out, leader, relative, num_steps, result)
+        relative, t_f = relative[:, 0], t_f[0]
+    traj = Trajectory(ts_out, leader, relative, num_steps, result, t_f, t_l)
+    if throw:
+        traj = _raise_if_below_surface(traj, body)
+    return traj
+
+
+def _check_separation_for_zero_atol(rel):
+    sep = array_namespace(rel).linalg.norm(host_values(rel)[:, :3], axis=-1)
+    return require(
+        rel,
+        sep <= 0,
+        "atol=0 needs every follower at a nonzero separation (its error is controlled "
+        "relative to it): pass atol > 0 km, or move the follower; rel0 separation (km)",
+        shown=sep,
+    )
+
+
+@contextlib.contextmanager
+def _forward_mode_hint(adjoint):
+    """Turn JAX's message for jvp of the default (reverse-mode) adjoint into advice."""
+    try:
+        yield
+    except TypeError as err:
+        if "forward-mode autodiff" not in str(err) or not isinstance(adjoint, str):
+            raise
+        raise TypeError(
+            f"propagate(adjoint={adjoint!r}) supports reverse-mode autodiff (jax.grad, "
+            "jax.vjp, jax.jacrev) only; for jax.jvp, jax.jacfwd or jax.hessian pass "
+            "adjoint='forward'."
+        ) from err

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._frames import eci_from_leader, leader_from_eci, lvlh_to_eci_matrix
-from ._validate import check_last_axis, require_finite
+from ._frames import check_not_rectilinear, eci_from_leader, leader_from_eci, lvlh_to_eci_matrix
+from ._validate import check_last_axis, require, require_finite
 
 
 def lvlh_angular_velocity(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
@@ -51,6 +51,14 @@ def relative_from_eci(
     r_f = require_finite(r_f, "r_follower")
     v_f = require_finite(v_f, "v_follower")
     r_l, v_l = jnp.asarray(r_leader), jnp.asarray(v_leader)
+    check_last_axis(r_l, 3, "r_leader")
+    check_last_axis(v_l, 3, "v_leader")
+    # Checked here so that the messages name these arguments, not leader_from_eci's.
+    r_l = require_finite(r_l, "r_leader")
+    v_l = require_finite(v_l, "v_leader")
+    rn = jnp.linalg.norm(r_l, axis=-1)
+    r_l = require(r_l, rn <= 0, "r_leader: position norm must be > 0 km", shown=rn)
+    v_l = check_not_rectilinear(r_l, v_l, "v_leader")
     leader = leader_from_eci(r_l, v_l, body)
     c = lvlh_to_eci_matrix(leader[..., 3], leader[..., 4], leader[..., 5])
     w_x, w_z = lvlh_angular_velocity(leader, body)
@@ -73,6 +81,8 @@ def eci_from_relative(
     leader, rel = jnp.asarray(leader), jnp.asarray(rel)
     check_last_axis(leader, 6, "leader")
     check_last_axis(rel, 6, "rel")
+    leader = require_finite(leader, "leader")
+    rel = require_finite(rel, "rel")
     r_l, v_l = eci_from_leader(leader, body)
     c = lvlh_to_eci_matrix(leader[..., 3], leader[..., 4], leader[..., 5])
     w_x, w_z = lvlh_angular_velocity(leader, body)

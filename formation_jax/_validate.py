@@ -76,14 +76,133 @@ def check_last_axis(x, size: int, name: str, *, max_ndim: int | None = None):
 
 
 def warn_if_low_precision(x, name: str):
-    """Warn when a state array is float32 (or lower): relative states are ~1e-4 of the
-    leader's magnitude, so float32 loses centimetres to metres."""
+    """Warn when a state array is float32 (or lower).
+
+    Measured after one LEO orbit against float64: float32 puts the relative positions
+    ~2 % of the separation off for bounded (Hill/CW) followers at 0.1 to 10 km (23 m at
+    1 km) and up to ~20 % for drifting ones, whatever the tolerance (1e-9 to 1e-4 give
+    the same error), so the solvers also floor their tolerances at float32's resolution.
+    """
     dtype = jnp.result_type(x)
-    if jnp.issubdtype(dtype, jnp.floating) and jnp.finfo(dtype).bits < 64:
+    if is_low_precision(dtype):
         warnings.warn(
-            f"{name} is {dtype}: relative positions lose centimetres or more in float32. "
-            "Enable float64 with jax.config.update('jax_enable_x64', True) before creating "
-            "arrays.",
+            f"{name} is {dtype}: in float32 relative positions are off by ~2 % (bounded "
+            "followers) to ~20 % (drifting ones) of the separation per orbit (23 m at 1 km "
+            "after one LEO orbit, measured against float64), whatever the tolerance; "
+            f"tolerances are raised to rtol >= {LOW_PRECISION_RTOL_FLOOR:g}, "
+            f"atol >= {LOW_PRECISION_ATOL_FLOOR:g} km. Enable float64 with "
+            "jax.config.update('jax_enable_x64', True) before creating arrays.",
             LowPrecisionWarning,
             stacklevel=3,
         )
+
+
+# ------------------------------------------------------------------ solver options
+# Options are Python numbers fixed per compiled solve, so they are always checked on the
+# host, before anything is traced or compiled.
+
+
+def _number(x, name: str) -> float:
+    if isinstance(x, jax.core.Tracer):
+        raise ValueError(
+            f"{name} must be a concrete number: it is a static solver option and cannot be "
+            "traced (do not pass it through jit, vmap or grad)"
+        )
+    if isinstance(x, bool):
+        raise ValueError(f"{name} must be a real number, got {x!r}")
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a real number, got {x!r}") from None
+
+
+def check_rtol(rtol, name: str = "rtol") -> float:
+    """`rtol` as a float in (0, 1)."""
+    v = _number(rtol, name)
+    if not 0.0 < v < 1.0:
+        raise ValueError(f"{name} must satisfy 0 < {name} < 1, got {v:.10g}")
+    return v
+
+
+def check_atol(atol, name: str = "atol") -> float:
+    """`atol` as a finite float >= 0 (km)."""
+    v = _number(atol, name)
+    if not (np.isfinite(v) and v >= 0.0):
+        raise ValueError(f"{name} must be a finite number >= 0 km, got {v:.10g}")
+    return v
+
+
+def check_dt0(dt0, name: str = "dt0"):
+    """`dt0` as None or a finite float > 0 (s)."""
+    if dt0 is None:
+        return None
+    v = _number(dt0, name)
+    if not (np.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name} must be None or a finite number > 0 s, got {v:.10g}")
+    return v
+
+
+def check_max_steps(max_steps, name: str = "max_steps") -> int:
+    """`max_steps` as a Python int >= 1."""
+    if isinstance(max_steps, jax.core.Tracer) or isinstance(max_steps, bool):
+        raise ValueError(f"{name} must be a positive integer, got {max_steps!r}")
+    try:
+        v = float(max_steps)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive integer, got {max_steps!r}") from None
+    if not (np.isfinite(v) and v == int(v) and v >= 1):
+        raise ValueError(f"{name} must be a positive integer, got {max_steps!r}")
+    return int(v)
+
+
+# A float32 solve cannot resolve tolerances below its own resolution: asked for 1e-11, it
+# rejects step after step (161k steps for one LEO orbit). Floors of ~100 eps (relative)
+# and 1e-8 km keep it at ~100 steps per orbit; the error is then set by float32
+# arithmetic, not by the tolerance.
+LOW_PRECISION_RTOL_FLOOR = 1e-5
+LOW_PRECISION_ATOL_FLOOR = 1e-8
+
+
+def is_low_precision(dtype) -> bool:
+    return jnp.issubdtype(dtype, jnp.floating) and jnp.finfo(dtype).bits < 64
+
+
+def floor_tolerances(dtype, rtol: float, atol: float) -> tuple[float, float]:
+    """Tolerances raised to what `dtype` can resolve (unchanged in float64)."""
+    if not is_low_precision(dtype):
+        return rtol, atol
+    return max(rtol, LOW_PRECISION_RTOL_FLOOR), max(atol, LOW_PRECISION_ATOL_FLOOR)
+
+
+# ------------------------------------------------------------------ covariances
+
+
+def check_covariance(cov, name: str):
+    """Reject a covariance (..., 6, 6) that is non-finite, asymmetric or not positive
+    semi-definite. Concrete values are checked on the host (the message quotes the
+    smallest eigenvalue); traced ones through `eqx.error_if`."""
+    if jnp.shape(cov)[-2:] != (6, 6):
+        raise ValueError(f"{name} must have shape (..., 6, 6), got {jnp.shape(cov)}")
+    if _is_concrete(cov):
+        c = np.asarray(cov, dtype=np.float64)
+        bad = ~np.isfinite(c)
+        if bad.any():
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{name} must be finite, got {c[where]} at index {where}")
+        scale = max(float(np.max(np.abs(c))), np.finfo(np.float64).tiny)
+        asym = float(np.max(np.abs(c - np.swapaxes(c, -1, -2))))
+        if asym > 1e-10 * scale:
+            raise ValueError(f"{name} must be symmetric, got max |C - C^T| = {asym:.3g}")
+        w = np.linalg.eigvalsh(0.5 * (c + np.swapaxes(c, -1, -2)))
+        tol = 1e-10 * np.maximum(np.max(np.abs(w), axis=-1), np.finfo(np.float64).tiny)
+        low = w.min(axis=-1)
+        if np.any(low < -tol):
+            raise ValueError(
+                f"{name} must be positive semi-definite (all eigenvalues >= 0), got smallest "
+                f"eigenvalue {low.min():.6g}"
+            )
+        return cov
+    cov = require_finite(cov, name)
+    w = jnp.linalg.eigvalsh(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
+    tol = 1e-10 * jnp.max(jnp.abs(w), axis=-1, keepdims=True)
+    return eqx.error_if(cov, jnp.any(w < -tol), f"{name} must be positive semi-definite")

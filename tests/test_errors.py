@@ -2,6 +2,7 @@
 error or an explicit flag, never a silently truncated trajectory."""
 
 import re
+import time
 
 import diffrax
 import equinox as eqx
@@ -220,7 +221,7 @@ def test_float32_input_warns():
         rel0 = jnp.asarray(REL0, dtype=jnp.float32)
         ts = jnp.asarray(TS[:2] / 50, dtype=jnp.float32)
         assert leader0.dtype == jnp.float32
-        with pytest.warns(fj.LowPrecisionWarning, match=r"float32.*centimetres"):
+        with pytest.warns(fj.LowPrecisionWarning, match=r"float32.*of the separation per orbit"):
             traj = fj.propagate(leader0, rel0, ts, rtol=1e-5, atol=1e-6)
         assert traj.relative.dtype == jnp.float32
     # A float32 follower alone is enough to warn, even with x64 on.
@@ -279,3 +280,371 @@ def test_value_errors_raise_under_user_jit():
     # Shape errors are structural: they are raised while tracing, as ValueError.
     with pytest.raises(ValueError, match=r"leader0 must have shape \(6,\)"):
         run(LEADER0[:5], REL0, TS)
+
+
+# --- host checks come before any compilation ---------------------------------------------
+
+
+class _Compilations:
+    """Records every jaxpr trace and backend compilation (jax.monitoring, public API)
+    while active, with the name of the function compiled."""
+
+    def __init__(self):
+        self.names = []
+
+    def __call__(self, event, duration, **kwargs):
+        del duration
+        if event.endswith(("jaxpr_trace_duration", "backend_compile_duration")):
+            self.names.append(str(kwargs.get("fun_name", "")))
+
+    def __enter__(self):
+        self.start = time.perf_counter()
+        jax.monitoring.register_event_duration_secs_listener(self)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self)
+        self.seconds = time.perf_counter() - self.start
+        return False
+
+    def solves(self):
+        return [n for n in self.names if "solve" in n or "chunk" in n]
+
+
+def _raises_before_solving(match, fn, *args, **kwargs):
+    """The error is a ValueError matching `match`, no solve was traced or compiled, and
+    it came at once (a host check takes milliseconds; the bad solves took minutes)."""
+    with _Compilations() as seen:
+        msg = _raises(match, fn, *args, **kwargs)
+    assert seen.solves() == [], seen.solves()
+    assert seen.seconds < 2.0, seen.seconds
+    return msg
+
+
+@pytest.mark.parametrize("model", ["nonlinear", "linear"])
+@pytest.mark.parametrize(
+    "name,value,match",
+    [
+        ("rtol", 0.0, r"rtol must satisfy 0 < rtol < 1, got 0$"),
+        ("rtol", np.nan, r"rtol must satisfy 0 < rtol < 1, got nan"),
+        ("rtol", -1e-9, r"rtol must satisfy 0 < rtol < 1, got -1e-09"),
+        ("rtol", 2.0, r"rtol must satisfy 0 < rtol < 1, got 2"),
+        ("rtol", "tight", r"rtol must be a real number, got 'tight'"),
+        ("atol", -1e-12, r"atol must be a finite number >= 0 km, got -1e-12"),
+        ("atol", np.inf, r"atol must be a finite number >= 0 km, got inf"),
+        ("dt0", 0.0, r"dt0 must be None or a finite number > 0 s, got 0"),
+        ("dt0", -10.0, r"dt0 must be None or a finite number > 0 s, got -10"),
+        ("dt0", np.nan, r"dt0 must be None or a finite number > 0 s, got nan"),
+        ("max_steps", 0, r"max_steps must be a positive integer, got 0"),
+        ("max_steps", -5, r"max_steps must be a positive integer, got -5"),
+        ("max_steps", 10.5, r"max_steps must be a positive integer, got 10.5"),
+        ("max_steps", True, r"max_steps must be a positive integer, got True"),
+        ("max_steps", None, r"max_steps must be a positive integer, got None"),
+    ],
+)
+def test_bad_solver_options(model, name, value, match):
+    _raises_before_solving(match, fj.propagate, LEADER0, REL0, TS, model=model, **{name: value})
+
+
+def test_rtol_and_atol_zero():
+    _raises_before_solving(r"rtol must satisfy", fj.propagate, LEADER0, REL0, TS, rtol=0.0,
+                           atol=0.0)
+
+
+def test_zero_atol_needs_nonzero_separation():
+    rel0 = REL0.copy()
+    rel0[1, :3] = 0.0
+    msg = _raises_before_solving(
+        r"atol=0 needs every follower at a nonzero separation.*got 0 at index \(1,\)",
+        fj.propagate, LEADER0, rel0, TS, atol=0.0,
+    )
+    assert "pass atol > 0" in msg
+    # With every follower away from the leader, atol = 0 is a valid choice; the linear
+    # model has no separation scale and ignores atol.
+    assert bool(fj.propagate(LEADER0, REL0, TS, atol=0.0).succeeded)
+    assert bool(fj.propagate(LEADER0, rel0, TS, atol=0.0, model="linear").succeeded)
+
+
+def test_options_checked_in_linear_stm_and_monte_carlo():
+    _raises_before_solving(r"rtol must satisfy", fj.linear_stm, LEADER0, TS, rtol=0.0)
+    _raises_before_solving(r"max_steps must be", fj.linear_stm, LEADER0, TS, max_steps=0)
+    cov = np.diag([1e-6] * 3 + [1e-12] * 3)
+    for kw in (dict(rtol=np.nan), dict(dt0=0.0), dict(atol=-1.0), dict(max_steps=-5)):
+        _raises_before_solving(
+            r"(rtol|dt0|atol|max_steps) must", fj.monte_carlo, LEADER0, REL0, TS,
+            jax.random.key(0), 4, rel_cov=cov, progress=False, **kw,
+        )
+
+
+# --- the body ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("mu", 0.0, r"Body.mu must be finite and > 0 km\^3/s\^2, got 0"),
+        ("mu", -398600.0, r"Body.mu must be finite and > 0 km\^3/s\^2, got -398600"),
+        ("mu", np.nan, r"Body.mu must be finite and > 0 km\^3/s\^2, got nan"),
+        ("radius", 0.0, r"Body.radius must be finite and > 0 km, got 0"),
+        ("radius", -6378.0, r"Body.radius must be finite and > 0 km, got -6378"),
+        ("j2", np.nan, r"Body.j2 must be finite, got nan"),
+        ("j2", np.inf, r"Body.j2 must be finite, got inf"),
+    ],
+)
+def test_bad_body(field, value, match):
+    consts = dict(mu=ref.MU, radius=ref.RE, j2=ref.J2)
+    consts[field] = value
+    _raises_before_solving(match, fj.Body, **consts)
+    with pytest.raises(ValueError, match=r"Body.mu must be finite and > 0"):
+        fj.Body(mu=np.array([ref.MU, -1.0]), radius=ref.RE, j2=ref.J2)
+
+
+def test_body_still_traces_and_differentiates():
+    """The check of concrete constants must not get in the way of jit, vmap or grad
+    over a Body, nor of a Body built from traced values."""
+    k = jax.jit(lambda mu: fj.Body(mu=mu, radius=ref.RE, j2=ref.J2).k_j2)(ref.MU)
+    assert np.isclose(float(k), 1.5 * ref.J2 * ref.MU * ref.RE**2)
+    ks = jax.vmap(lambda mu: fj.Body(mu, ref.RE, ref.J2).k_j2)(jnp.array([1.0, 2.0]))
+    assert np.allclose(ks, 1.5 * ref.J2 * np.array([1.0, 2.0]) * ref.RE**2)
+    g = jax.grad(lambda b: b.k_j2)(fj.EARTH)  # a Body of gradients: d/dj2 = 1.5 mu Re^2
+    assert np.isclose(float(g.j2), 1.5 * ref.MU * ref.RE**2)
+
+
+def test_traced_bad_body_raises_at_run_time():
+    run = eqx.filter_jit(
+        lambda mu: fj.propagate(LEADER0, REL0, TS, body=fj.Body(mu, ref.RE, ref.J2)).relative
+    )
+    assert np.all(np.isfinite(np.asarray(run(jnp.asarray(ref.MU)))))
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"body.mu must be finite and > 0"):
+        run(jnp.asarray(-1.0))
+
+
+# --- followers and orbits that fall through the centre ----------------------------------
+
+
+def test_follower_at_rest_in_eci():
+    r_l, v_l = fj.eci_from_leader(LEADER0)
+    r_f = np.asarray(r_l) + np.array([0.5, -0.3, 0.2])
+    rel0 = np.stack([REL0[0], np.asarray(fj.relative_from_eci(r_l, v_l, r_f, np.zeros(3)))])
+    msg = _raises_before_solving(
+        r"rel0: the follower's ECI orbit is rectilinear .* got \S+ at index \(1,\)",
+        fj.propagate, LEADER0, rel0, TS,
+    )
+    assert "|r_j x v_j| must be > 0" in msg
+    # Radial ECI velocity: the same.
+    v_radial = 3.0 * r_f / np.linalg.norm(r_f)
+    rel_radial = np.asarray(fj.relative_from_eci(r_l, v_l, r_f, v_radial))
+    _raises_before_solving(r"rectilinear", fj.propagate, LEADER0, rel_radial, TS)
+
+
+@pytest.mark.parametrize("v", [np.zeros(3), np.array([2.0, 0.0, 0.0])], ids=["zero", "radial"])
+def test_rectilinear_state_to_elements(v):
+    r = np.array([7000.0, 0.0, 0.0])
+    for fn in (fj.eci_to_elements, fj.leader_from_eci):
+        msg = _raises_before_solving(r"^v: the orbit is rectilinear", fn, r, v)
+        assert "got 0" in msg
+
+
+@pytest.mark.parametrize("fn", ELEMENT_FUNCTIONS)
+@pytest.mark.parametrize(
+    "index,name", [(3, "right ascension of the node raan"), (4, "argument of perigee argp"),
+                   (5, "true anomaly nu")]
+)
+def test_nan_angles_to_elements(fn, index, name):
+    args = [8000.0, 0.1, 0.5, 0.2, 0.3, 0.4]
+    args[index] = np.nan
+    _raises_before_solving(rf"{name} must be finite, got nan", fn, *args)
+
+
+def test_eci_from_relative_rejects_nan():
+    rel = REL0.copy()
+    rel[0, 4] = np.nan
+    _raises(r"^rel must be finite, got nan at index \(0, 4\)", fj.eci_from_relative, LEADER0, rel)
+    leader = LEADER0.copy()
+    leader[3] = np.nan
+    _raises(r"^leader must be finite, got nan at index \(3,\)", fj.eci_from_relative, leader,
+            REL0)
+
+
+def test_relative_from_eci_names_its_arguments():
+    r, v = (np.asarray(x) for x in fj.eci_from_leader(LEADER0))
+    nan_r = r.copy()
+    nan_r[0] = np.nan
+    _raises(r"^r_leader must be finite, got nan at index \(0,\)", fj.relative_from_eci,
+            nan_r, v, r, v)
+    _raises(r"^r_leader: position norm must be > 0 km, got 0", fj.relative_from_eci,
+            np.zeros(3), v, r, v)
+    _raises(r"^v_leader: the orbit is rectilinear", fj.relative_from_eci, r, 0 * v, r, v)
+    _raises(r"^v_leader must be finite", fj.relative_from_eci, r, v * np.nan, r, v)
+
+
+# --- covariances ------------------------------------------------------------------------
+
+
+def _transition():
+    return fj.stm(LEADER0, REL0, TS[:3])
+
+
+def test_linear_covariance_rejects_nan_and_non_psd():
+    tr = _transition()
+    good = np.diag([1e-6, 1e-6, 1e-6, 1e-12, 1e-12, 1e-12])
+    assert np.all(np.linalg.eigvalsh(np.asarray(fj.linear_covariance(tr, rel_cov=good))) > 0)
+    nan = good.copy()
+    nan[2, 2] = np.nan
+    _raises(r"rel_cov must be finite, got nan at index \(2, 2\)", fj.linear_covariance, tr,
+            rel_cov=nan)
+    non_psd = good.copy()
+    non_psd[0, 1] = non_psd[1, 0] = 1e-5  # |C01| > sqrt(C00 C11): an eigenvalue < 0
+    lam = np.linalg.eigvalsh(non_psd).min()
+    msg = _raises(r"rel_cov must be positive semi-definite", fj.linear_covariance, tr,
+                  rel_cov=non_psd)
+    assert f"{lam:.6g}" in msg
+    asym = good.copy()
+    asym[0, 1] = 1e-7
+    _raises(r"rel_cov must be symmetric", fj.linear_covariance, tr, rel_cov=asym)
+    # predict_covariance checks before solving.
+    _raises_before_solving(r"leader_cov must be positive semi-definite", fj.predict_covariance,
+                           LEADER0, REL0, TS, leader_cov=-np.eye(6))
+
+
+def test_traced_non_psd_covariance_raises_at_run_time():
+    tr = _transition()
+    f = eqx.filter_jit(lambda c: fj.linear_covariance(tr, rel_cov=c))
+    with pytest.raises(eqx.EquinoxRuntimeError, match="rel_cov must be positive semi-definite"):
+        f(jnp.asarray(-np.eye(6)))
+
+
+# --- Monte Carlo samplers ---------------------------------------------------------------
+
+
+def _mc(sampler):
+    return fj.monte_carlo(LEADER0, REL0, TS, jax.random.key(0), 4, sampler=sampler,
+                          progress=False)
+
+
+def test_sampler_with_wrong_shape():
+    def one_follower_too_many(key, index):
+        return jnp.asarray(LEADER0), jnp.zeros((3, 6)) + jnp.asarray(REL0[0])
+
+    msg = _raises_before_solving(r"sampler\(key, index\) must return \(leader \(6,\), rel "
+                                 r"\(2, 6\)\)", _mc, one_follower_too_many)
+    assert "(6,) and (3, 6)" in msg
+
+    def no_pair(key, index):
+        return jnp.asarray(LEADER0)
+
+    _raises_before_solving(r"must return a pair", _mc, no_pair)
+
+
+def test_sampler_not_traceable():
+    def uses_python_int(key, index):
+        shift = 1e-3 * int(index)  # concretizes a tracer
+        return jnp.asarray(LEADER0), jnp.asarray(REL0) + shift
+
+    msg = _raises_before_solving(r"sampler must be JAX-traceable", _mc, uses_python_int)
+    assert "jax.numpy and jax.random" in msg
+
+
+# --- below the surface during the run ---------------------------------------------------
+
+
+def test_follower_below_the_surface_during_the_run():
+    """(-100, 0, 0, -2, 0, 0) km, km/s starts above the surface and dives 1000 km below
+    it. The time is checked against the ECI truth: the follower's radius from a plain
+    scipy J2 propagation crosses the Earth's radius at the same time."""
+    rel0 = np.stack([REL0[0], np.array([-100.0, 0.0, 0.0, -2.0, 0.0, 0.0])])
+    ts = np.linspace(0.0, 0.5 * PERIOD, 301)
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"follower 1 at t = \d+.*s went below"):
+        fj.propagate(LEADER0, rel0, ts)
+    traj = fj.propagate(LEADER0, rel0, ts, throw=False)
+    assert bool(traj.succeeded)
+    assert np.asarray(traj.below_surface).tolist() == [False, True]
+    assert float(traj.surface_time[0]) == np.inf and float(traj.leader_surface_time) == np.inf
+    r_l, v_l = (np.asarray(x) for x in fj.eci_from_leader(LEADER0))
+    r_f, v_f = ref.eci_from_lvlh(r_l, v_l, rel0[1])
+    fine = np.linspace(0.0, ts[-1], 20001)
+    r, _ = ref.propagate_eci(r_f, v_f, fine)
+    radius = np.linalg.norm(r[:, 0], axis=-1)
+    assert radius.min() < ref.RE - 900  # it really goes deep
+    t_cross = fine[np.argmax(radius <= ref.RE)]
+    # Linear interpolation between outputs 0.5 * PERIOD / 300 ~ 10 s apart.
+    assert abs(float(traj.surface_time[1]) - t_cross) < 2.0
+    # A single follower gives a scalar time; the linear model flags it too.
+    one = fj.propagate(LEADER0, rel0[1], ts, throw=False)
+    assert one.surface_time.shape == () and bool(one.below_surface)
+    lin = fj.propagate(LEADER0, rel0, ts, throw=False, model="linear")
+    assert np.asarray(lin.below_surface).tolist() == [False, True]
+    # A formation that stays above: nothing flagged, throw=True returns normally.
+    ok = fj.propagate(LEADER0, REL0, ts)
+    assert not np.any(np.asarray(ok.below_surface))
+
+
+def test_below_surface_under_jit_raises_at_run_time():
+    rel0 = np.array([[-100.0, 0.0, 0.0, -2.0, 0.0, 0.0]])
+    ts = np.linspace(0.0, 0.5 * PERIOD, 101)
+    run = eqx.filter_jit(lambda r: fj.propagate(LEADER0, r, ts).relative)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="went below the body's surface"):
+        run(rel0)
+
+
+# --- highly eccentric orbits ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("nu", [0.0, np.pi], ids=["perigee", "apogee"])
+def test_very_eccentric_orbit_from_perigee_or_apogee(nu):
+    """e = 0.999 (perigee 6687 km) over one orbit: with error scales fixed at t0 this
+    took over 8e5 steps from either end; scaled on the current state, about 1e3. The
+    result is checked against the ECI truth (scipy DOP853 of the follower's offset)."""
+    a, e = 6687.0 / 0.001, 0.999
+    r_l, v_l = ref.kepler_to_eci(a, e, 0.9, 0.3, 0.5, nu)
+    r_f, v_f = ref.bounded_followers(r_l, v_l, (1.0,), seed=5)
+    leader0 = fj.leader_from_eci(r_l, v_l)
+    rel0 = fj.relative_from_eci(r_l, v_l, r_f, v_f)
+    period = 2 * np.pi * np.sqrt(a**3 / ref.MU)
+    ts = np.linspace(0.0, period, 9)
+    traj = fj.propagate(leader0, rel0, ts, max_steps=20_000)
+    assert int(traj.num_steps) < 5_000
+    truth = ref.relative_truth(r_l, v_l, r_f, v_f, ts, rtol=3e-14)
+    sep = np.linalg.norm(truth[..., :3], axis=-1)
+    err = np.linalg.norm(np.asarray(traj.relative)[..., :3] - truth[..., :3], axis=-1)
+    # From apogee, the truth itself is uncertain at ~3e-7 of the final separation after
+    # the perigee pass (it moves by 1.1e-6 km of 3.3 km between its rtol 1e-13 and
+    # 3e-14, while the library's result moves by less from rtol 1e-11 to 1e-13): the
+    # bound is 1e-5 of the separation, orders of magnitude below any step-control defect.
+    assert np.all(err < 1e-5 * sep), (err / sep).max()
+
+
+# --- autodiff and precision -------------------------------------------------------------
+
+
+def test_jacfwd_at_the_default_adjoint_says_what_to_do():
+    f = lambda r0: fj.propagate(LEADER0, r0, TS[:2]).relative[-1]  # noqa: E731
+    with pytest.raises(TypeError, match=r"pass adjoint='forward'"):
+        jax.jacfwd(f)(jnp.asarray(REL0))
+    g = lambda r0: fj.propagate(LEADER0, r0, TS[:2], adjoint="forward").relative[-1]  # noqa: E731
+    jac = np.asarray(jax.jacfwd(g)(jnp.asarray(REL0)))
+    # Against central finite differences of the same solve.
+    eps = 1e-6
+    d = np.zeros_like(REL0)
+    d[0, 1] = eps
+    fd = (np.asarray(f(REL0 + d)) - np.asarray(f(REL0 - d))) / (2 * eps)
+    assert np.allclose(jac[:, :, 0, 1], fd, rtol=1e-5, atol=1e-9)
+
+
+def test_float32_default_tolerances_do_not_grind():
+    """float32 with the default (float64) tolerances took 161k steps for one orbit; the
+    tolerances are now floored at float32's resolution, and the warning says how large
+    the error is (measured in the warning's docstring: ~2 % of the separation)."""
+    with jax.enable_x64(False):
+        leader0 = jnp.asarray(LEADER0, dtype=jnp.float32)
+        rel0 = jnp.asarray(REL0, dtype=jnp.float32)
+        ts = jnp.asarray(np.linspace(0.0, PERIOD, 5), dtype=jnp.float32)
+        with pytest.warns(fj.LowPrecisionWarning, match=r"tolerances are raised to rtol >= 1e-05"):
+            traj = fj.propagate(leader0, rel0, ts)
+        assert traj.relative.dtype == jnp.float32
+        assert bool(traj.succeeded) and int(traj.num_steps) < 1_000
+    truth = np.asarray(fj.propagate(LEADER0, REL0, np.linspace(0.0, PERIOD, 5)).relative)
+    sep = np.linalg.norm(REL0[:, :3], axis=-1)
+    err = np.linalg.norm(np.asarray(traj.relative, float)[..., :3] - truth[..., :3], axis=-1)
+    # The warning's figure: up to ~20 % of the separation per orbit (follower 1 drifts).
+    assert np.all(err < 0.3 * sep), err / sep
