@@ -1,15 +1,106 @@
-"""The `formation-jax` command line."""
+"""The `formation-jax` command line.
+
+Only the standard library is imported here: `--help` and argument errors answer at
+once, and JAX, diffrax and the library's modules are imported by the command that
+needs them. Every argument is checked by argparse before anything is computed: a bad
+one exits with status 2 and one line naming the flag, never a traceback.
+"""
 
 import argparse
+import importlib.util
+import math
+import os
 import sys
 import time
 
+# Largest demo run: 40 outputs per orbit, so 1000 orbits is 40,001 output times and a
+# few minutes of solving; anything longer belongs in a script calling propagate.
+MAX_DEMO_ORBITS = 1000
+MAX_FOLLOWERS = 100
+_PLOT_FORMATS = {"png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff",
+                 "webp", "pgf"}
 
-def _enable_x64():
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        # One line (argparse would add the whole usage), with argparse's status 2.
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def real(lo=-math.inf, hi=math.inf, *, lo_open=False, unit=""):
+    """An argparse type: a finite number in [lo, hi] (or (lo, hi] with `lo_open`)."""
+    unit = f" {unit}" if unit else ""
+
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        too_low = value <= lo if lo_open else value < lo
+        if not math.isfinite(value) or too_low or value > hi:
+            left = "(" if lo_open else "["
+            raise argparse.ArgumentTypeError(
+                f"must be a finite number in {left}{lo:g}, {hi:g}]{unit}, got {text}"
+            )
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def integer(lo, hi):
+    """An argparse type: an integer in [lo, hi]."""
+
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}], got {text}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def plot_path(text):
+    """An argparse type: a figure file that can be written, checked before any work
+    (matplotlib installed, a known format, the folder exists and is writable)."""
+    if text.lower() == "none":  # accepted for the old `design --plot none`
+        return None
+    try:
+        found = importlib.util.find_spec("matplotlib") is not None
+    except (ImportError, ValueError):  # a broken or blocked install
+        found = False
+    if not found:
+        raise argparse.ArgumentTypeError("needs matplotlib: pip install 'formation-jax[plot]'")
+    suffix = os.path.splitext(text)[1].lower().lstrip(".")
+    if suffix not in _PLOT_FORMATS:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: the file name must end in a figure format such as .png, .pdf or .svg"
+        )
+    folder = os.path.dirname(os.path.abspath(text))
+    if not os.path.isdir(folder):
+        raise argparse.ArgumentTypeError(f"{text!r}: folder {folder} does not exist")
+    if os.path.isdir(text) or not os.access(folder, os.W_OK) or (
+        os.path.exists(text) and not os.access(text, os.W_OK)
+    ):
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be written")
+    return text
+
+
+def setup_jax(args):
+    """float64 and the persistent compilation cache, for a command that computes."""
     import jax
+
+    from ._cache import enable_compilation_cache
 
     # The command line owns its process, so unlike the library it may set float64.
     jax.config.update("jax_enable_x64", True)
+    if args.compilation_cache:
+        # A second run then loads the compiled solves instead of compiling them again.
+        enable_compilation_cache()
 
 
 def _demo_formation(alt_km, inc_deg, radius_km, n_followers):
@@ -58,9 +149,7 @@ def _print_table(title, rows, leader_drift):
 
 
 def demo(args) -> int:
-    _enable_x64()
-    if args.plot:
-        _require_matplotlib()
+    setup_jax(args)
     import diffrax
     import jax.numpy as jnp
     import numpy as np
@@ -113,67 +202,118 @@ def demo(args) -> int:
     return 0
 
 
-def _require_matplotlib():
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        sys.exit("--plot needs matplotlib: pip install 'formation-jax[plot]'")
-
-
 def _plot_relative(rel, rel_designed, path):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    fig, axes_all = plt.subplots(2, 3, figsize=(13, 8.4))
-    rows = ((rel, "Hill/CW initial conditions"), (rel_designed, "designed"))
+    n = rel.shape[1]
+    colors = plt.get_cmap("tab10" if n <= 10 else "viridis")(
+        [k / max(n - 1, 1) if n > 10 else k for k in range(n)]
+    )
+    markers = "osD^vP*X<>"
+    fig, axes_all = plt.subplots(2, 3, figsize=(13, 8.8))
+    rows = ((rel, "Hill/CW initial conditions"), (rel_designed, "designed (design_bounded)"))
     for axes, (states, label) in zip(axes_all, rows, strict=True):
-        _plot_row(axes, states, label)
-    fig.suptitle("Relative orbits in the leader's LVLH frame (nonlinear J2)")
-    fig.tight_layout()
+        _plot_row(axes, states, label, colors, markers)
+    handles = [
+        Line2D([], [], color=colors[k], marker=markers[k % len(markers)], ms=5, lw=1.2,
+               mfc="none", ls=_LINE_STYLES[k % len(_LINE_STYLES)], label=f"follower {k}")
+        for k in range(n)
+    ]
+    handles += [
+        Line2D([], [], color="k", marker="*", ms=11, ls="none", label="leader (LVLH origin)"),
+        Line2D([], [], color="0.3", marker="o", ms=6, ls="none", mfc="none",
+               label="start of each follower"),
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8,
+               frameon=False)
+    fig.suptitle(
+        "Relative orbits in the leader's LVLH frame (nonlinear J2): x radial, y along-track, "
+        "z cross-track"
+    )
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-def _plot_row(axes, rel, label):
+_LINE_STYLES = ("-", "--", ":", "-.")
+
+
+def _plot_row(axes, rel, label, colors, markers):
     pairs = [(1, 0, "y along-track (km)", "x radial (km)"),
              (1, 2, "y along-track (km)", "z cross-track (km)"),
              (0, 2, "x radial (km)", "z cross-track (km)")]
     for ax, (i, j, xl, yl) in zip(axes, pairs, strict=True):
         for k in range(rel.shape[1]):
-            ax.plot(rel[:, k, i], rel[:, k, j], lw=0.8, label=f"follower {k}")
-            ax.plot(rel[0, k, i], rel[0, k, j], "k.", ms=4)
-        ax.plot(0, 0, "r*", ms=10)
+            # Evenly phased followers share one relative orbit: line styles keep each
+            # visible where they overlap.
+            ax.plot(rel[:, k, i], rel[:, k, j], lw=1.1, color=colors[k],
+                    ls=_LINE_STYLES[k % len(_LINE_STYLES)])
+            # Hollow marker at the start, in the follower's colour and its own shape.
+            ax.plot(rel[0, k, i], rel[0, k, j], marker=markers[k % len(markers)], ms=7,
+                    mfc="none", mew=1.4, color=colors[k], ls="none")
+        ax.plot(0, 0, "k*", ms=11)
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
-        ax.set_title(label, fontsize=9)
-    axes[0].legend(fontsize=7)
+        ax.set_title(f"{label}: {yl.split()[0]} vs {xl.split()[0]}", fontsize=9)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
         prog="formation-jax", description="Satellite formation flying under J2, in JAX."
     )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("demo", help="propagate a default four-follower LEO formation")
-    p.add_argument("--alt", type=float, default=700.0, help="leader altitude, km")
-    p.add_argument("--inc", type=float, default=45.0, help="leader inclination, deg")
-    p.add_argument("--radius", type=float, default=1.0, help="formation radius, km")
-    p.add_argument("--followers", type=int, default=4)
-    p.add_argument("--orbits", type=int, default=10)
-    p.add_argument("--plot", metavar="FILE", help="write a figure of the relative orbits")
+    p.add_argument("--alt", type=real(100.0, 100_000.0, unit="km"), default=700.0,
+                   help="leader altitude, km, 100 to 100000 (default 700)")
+    p.add_argument("--inc", type=real(0.0, 180.0, unit="deg"), default=45.0,
+                   help="leader inclination, deg, 0 to 180 (default 45)")
+    p.add_argument("--radius", type=real(0.0, 100.0, lo_open=True, unit="km"), default=1.0,
+                   help="formation radius, km, > 0 and <= 100 (default 1)")
+    p.add_argument("--followers", type=integer(1, MAX_FOLLOWERS), default=4,
+                   help=f"number of followers, 1 to {MAX_FOLLOWERS} (default 4)")
+    p.add_argument("--orbits", type=integer(2, MAX_DEMO_ORBITS), default=10,
+                   help=f"orbits to propagate, 2 to {MAX_DEMO_ORBITS} (default 10); a progress "
+                   "bar shows long runs")
+    p.add_argument("--plot", metavar="FILE", type=plot_path,
+                   help="write a figure of the relative orbits (needs matplotlib)")
     p.set_defaults(func=demo)
-    try:
-        from ._cli_design import add_design_parser
-    except ImportError:
-        pass
-    else:
-        add_design_parser(sub)
+    from ._cli_design import add_design_parser
+
+    add_design_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of `formation-jax`; returns the exit status."""
+    # The persistent compilation cache is JAX-global configuration: it is switched on
+    # in a process of its own (the `formation-jax` program), not for a caller that has
+    # already imported JAX and called main() in-process (a test, a notebook).
+    fresh_process = "jax" not in sys.modules
+    parser = build_parser()
     args = parser.parse_args(argv)
-    return args.func(args)
+    args.compilation_cache = fresh_process
+    try:
+        return args.func(args)
+    except ValueError as err:
+        # The library rejected a combination the flags allow one by one (its message
+        # names its own argument); still a user error, so status 2 and no traceback.
+        print(f"{parser.prog} {args.command}: error: {str(err).splitlines()[0]}",
+              file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{parser.prog} {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except RuntimeError as err:
+        # A solve that failed (equinox.EquinoxRuntimeError: max_steps, below the surface).
+        print(f"{parser.prog} {args.command}: failed: {str(err).strip().splitlines()[0]}",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

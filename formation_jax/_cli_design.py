@@ -2,6 +2,11 @@
 
 import time
 
+from ._cli import integer, plot_path, real
+
+# The design is an optimization over the whole horizon: these bound it to minutes.
+MAX_DESIGN_FOLLOWERS = 24
+MAX_DESIGN_ORBITS = 200.0
 _METHODS = (("hcw", "Hill/CW"), ("ss", "Schweighart-Sedwick"), ("mean", "mean elements"))
 
 
@@ -13,34 +18,43 @@ def add_design_parser(subparsers):
         description=(
             "Design a projected circular orbit (PCO) that does not drift in the full "
             "nonlinear J2 model: prints the Hill/CW, Schweighart-Sedwick and mean-element "
-            "initial conditions and the optimized ones, with their drift, and writes a figure."
+            "initial conditions and the optimized ones, with their drift, and with --plot "
+            "writes a figure."
         ),
     )
-    p.add_argument("--alt", type=float, default=700.0, help="leader altitude, km (circular)")
-    p.add_argument("--inc", type=float, default=45.0, help="leader inclination, deg")
-    p.add_argument("--raan", type=float, default=0.0, help="leader node, deg")
-    p.add_argument("--pco", type=float, default=1.0, metavar="KM", help="PCO radius, km")
+    p.add_argument("--alt", type=real(100.0, 100_000.0, unit="km"), default=700.0,
+                   help="leader altitude, km (circular), 100 to 100000 (default 700)")
+    p.add_argument("--inc", type=real(0.0, 180.0, unit="deg"), default=45.0,
+                   help="leader inclination, deg, 0 to 180 (default 45)")
+    p.add_argument("--raan", type=real(-360.0, 360.0, unit="deg"), default=0.0,
+                   help="leader node, deg (default 0)")
+    p.add_argument("--pco", type=real(0.0, 100.0, lo_open=True, unit="km"), default=1.0,
+                   metavar="KM", help="PCO radius, km, > 0 and <= 100 (default 1)")
     p.add_argument(
         "--phase",
-        type=float,
+        type=real(-360.0, 360.0, unit="deg"),
         default=90.0,
         metavar="DEG",
-        help="PCO phase alpha at the start, deg (of the first follower)",
+        help="PCO phase alpha at the start, deg (of the first follower; default 90)",
     )
     p.add_argument(
         "--followers",
-        type=int,
+        type=integer(1, MAX_DESIGN_FOLLOWERS),
         default=1,
-        help="followers evenly phased on the PCO, designed together",
+        help=f"followers evenly phased on the PCO, designed together, 1 to "
+        f"{MAX_DESIGN_FOLLOWERS} (default 1)",
     )
-    p.add_argument("--orbits", type=float, default=15.0, help="design horizon, orbits")
+    p.add_argument("--orbits", type=real(2.0, MAX_DESIGN_ORBITS, unit="orbits"), default=15.0,
+                   help=f"design horizon, orbits, 2 to {MAX_DESIGN_ORBITS:g} (default 15)")
     p.add_argument(
         "--plot",
         "--out",
         dest="plot",
         metavar="FILE",
-        default="design.png",
-        help="figure to write (default design.png); 'none' to skip",
+        type=plot_path,
+        default=None,
+        help="write a figure of the drift and the PCO to FILE (needs matplotlib; none by "
+        "default)",
     )
     p.set_defaults(func=run_design)
     return p
@@ -56,10 +70,9 @@ def _fmt_state(rel):
 
 def run_design(args) -> int:
     """Run the `design` subcommand; returns the exit status."""
-    import jax
+    from ._cli import setup_jax
 
-    # The command line owns its process, so unlike the library it may set float64.
-    jax.config.update("jax_enable_x64", True)
+    setup_jax(args)
     import jax.numpy as jnp
     import numpy as np
 
@@ -71,18 +84,13 @@ def run_design(args) -> int:
     from ._initial_conditions import initial_conditions
     from ._propagate import propagate
 
-    if args.plot and args.plot.lower() != "none":
-        from ._cli import _require_matplotlib
-
-        _require_matplotlib()
     deg = np.pi / 180
     a = float(EARTH.radius) + args.alt
     start = time.perf_counter()
-    try:
-        leader0 = leader_from_elements(a, 0.0, args.inc * deg, args.raan * deg, 0.0, 0.0)
-        geometry = evenly_phased_pco(args.pco, args.followers, args.phase * deg)
-    except ValueError as err:
-        raise SystemExit(f"formation-jax design: {err}") from None
+    # A ValueError from here on (a combination the flags allow one by one) is reported
+    # by main() in one line, with status 2.
+    leader0 = leader_from_elements(a, 0.0, args.inc * deg, args.raan * deg, 0.0, 0.0)
+    geometry = evenly_phased_pco(args.pco, args.followers, args.phase * deg)
     n_f = args.followers
     print(
         f"Leader: circular {args.alt:g} km, i = {args.inc:g} deg. Geometry: {n_f} follower(s) on a "
@@ -92,10 +100,7 @@ def run_design(args) -> int:
         "full nonlinear J2 model, float64."
     )
     print("Designing (the first run compiles for ~10-20 s) ...", flush=True)
-    try:
-        res = design_bounded(leader0, geometry, n_orbits=args.orbits, progress=True)
-    except ValueError as err:
-        raise SystemExit(f"formation-jax design: {err}") from None
+    res = design_bounded(leader0, geometry, n_orbits=args.orbits, progress=True)
     design_s = res.seconds
 
     guesses = [
@@ -148,7 +153,7 @@ def run_design(args) -> int:
         "(alpha != 90 deg) makes it, and no initial condition can remove it without "
         "shrinking the cross-track motion."
     )
-    if args.plot and args.plot.lower() != "none":
+    if args.plot:
         _plot(ts / period, rel, names, along, args.plot)
         print(f"Figure written to {args.plot}")
     return 0
