@@ -93,31 +93,38 @@ class _FormationNorm(eqx.Module):
     """Error norm for the step-size controller, in each satellite's own units.
 
     The leader's error is measured relative to its orbit (r, v, h, and radians); each
-    follower's relative to its own separation. The step is sized for the worst
-    satellite, so a close follower is never controlled by the leader's tolerance.
+    follower's relative to its own separation, positions in km and velocities in km
+    times the mean motion. The step is sized for the worst satellite, so a close
+    follower is never controlled by the leader's tolerance. `at_state` rebuilds the
+    scales from the current states of a step.
     """
 
     leader_scale: Array
-    relative_scale: Array
-    # Kept to rebuild `relative_scale` from a follower's current separation.
-    rtol: Array | float = 0.0
-    atol: Array | float = 0.0
-    mean_motion: Array | float = 0.0
+    position_scale: Array  # (N,), km
+    rtol: float
+    atol: float
+    mean_motion: Array
 
     def at_state(self, y0: FormationState, y1: FormationState) -> "_FormationNorm":
-        sep = jnp.maximum(
-            jnp.linalg.norm(y0.relative[:3], axis=0), jnp.linalg.norm(y1.relative[:3], axis=0)
-        )
-        relative_scale = _relative_scale(sep, self.rtol, self.atol, self.mean_motion)
+        # One square root per follower: the larger squared separation of the step's ends.
+        sep2 = jnp.maximum(jnp.sum(y0.relative[:3] ** 2, axis=0),
+                           jnp.sum(y1.relative[:3] ** 2, axis=0))
+        position_scale = _position_scale(jnp.sqrt(sep2), self.rtol, self.atol)
         leader = jnp.where(y0.leader[0] > y1.leader[0], y0.leader, y1.leader)
-        leader_scale = leader_error_scale(leader, self.rtol)
         return eqx.tree_at(
-            lambda s: (s.leader_scale, s.relative_scale), self, (leader_scale, relative_scale)
+            lambda s: (s.leader_scale, s.position_scale),
+            self,
+            (leader_error_scale(leader, self.rtol), position_scale),
         )
 
     def __call__(self, err: FormationState):
         leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
-        followers = jnp.sqrt(jnp.mean((err.relative / self.relative_scale) ** 2, axis=0))
+        # Followers are (6, N) inside the solve.
+        inv = 1 / self.position_scale
+        inv_v = inv / self.mean_motion
+        pos2 = jnp.sum(err.relative[:3] ** 2, axis=0) * inv**2
+        vel2 = jnp.sum(err.relative[3:] ** 2, axis=0) * inv_v**2
+        followers = jnp.sqrt((pos2 + vel2) / 6)
         return jnp.maximum(leader, jnp.max(followers, initial=0.0))
 
 
@@ -188,21 +195,14 @@ def step_controller(norm, ts, step_to_outputs):
 # error made where the separation is large (apogee) is carried to where it is small
 # (perigee). At e = 0.74 and 50 km the default then holds 1 mm with a margin (1.1 mm with
 # the full rtol); LEO step counts do not change (the leader limits the step there).
-_FOLLOWER_RTOL_FRACTION = 0.5
+_FOLLOWER_RTOL_FRACTION = 0.7
 
 
-def _relative_scale(sep, rtol, atol, n):
-    # Follower velocities are scaled by the mean motion: a velocity error dv shifts the
-    # follower's semi-major axis and so grows into along-track drift ~ dv / n per orbit.
-    pos = _FOLLOWER_RTOL_FRACTION * rtol * sep + atol
-    return jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=0)
-
-
-def _error_scales(leader0, rel0, body, rtol, atol):
-    leader_scale = leader_error_scale(leader0, rtol)
-    n = leader_mean_motion(leader0, body)
-    sep = jnp.linalg.norm(rel0[:, :3], axis=-1)
-    return leader_scale, _relative_scale(sep, rtol, atol, n)
+def _position_scale(sep, rtol, atol):
+    # Velocities are scaled by the mean motion times this (see _FormationNorm): a
+    # velocity error dv shifts the follower's semi-major axis and so grows into
+    # along-track drift ~ dv / n per orbit.
+    return _FOLLOWER_RTOL_FRACTION * rtol * sep + atol
 
 
 def _adjoint(adjoint):
@@ -220,11 +220,14 @@ def _adjoint(adjoint):
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
                      progress_meter, dt0, step_to_outputs):
-    leader_scale, relative_scale = _error_scales(leader0, rel0, body, rtol, atol)
-    n = leader_mean_motion(leader0, body)
-    controller = step_controller(
-        _FormationNorm(leader_scale, relative_scale, rtol, atol, n), ts, step_to_outputs
+    norm = _FormationNorm(
+        leader_error_scale(leader0, rtol),
+        _position_scale(jnp.linalg.norm(rel0[:, :3], axis=-1), rtol, atol),
+        rtol,
+        atol,
+        leader_mean_motion(leader0, body),
     )
+    controller = step_controller(norm, ts, step_to_outputs)
     # Followers are stored (6, N) inside the solve: each state component is then
     # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
