@@ -138,6 +138,42 @@ def test_design_runs_without_matplotlib_and_writes_no_figure(tmp_path):
     assert any((tmp_path / "cache").iterdir())
 
 
+def test_demo_figure(tmp_path):
+    """The demo figure from synthetic relative orbits: every follower gets its own colour,
+    marker and line style, and the legend names followers, leader and start markers."""
+    np = pytest.importorskip("numpy")
+    pytest.importorskip("matplotlib")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from formation_jax import _cli
+
+    u = np.linspace(0, 2 * np.pi, 81)[:, None] + np.linspace(0, 2 * np.pi, 3, endpoint=False)
+    rel = np.zeros(u.shape + (6,))
+    rel[..., 0], rel[..., 1], rel[..., 2] = 0.5 * np.sin(u), np.cos(u), np.sin(u)
+    saved = []
+    real_close = plt.close
+    plt.close = lambda fig=None: saved.append(fig)  # keep the figure to inspect it
+    try:
+        _cli._plot_relative(rel, rel * 1.01, tmp_path / "fig.png")
+    finally:
+        plt.close = real_close
+    fig = saved[0]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels == ["follower 0", "follower 1", "follower 2", "leader (LVLH origin)",
+                      "start of each follower"]
+    lines = [ln for ln in fig.axes[0].get_lines() if len(ln.get_xdata()) > 1]
+    assert len({tuple(ln.get_color()) for ln in lines}) == 3
+    assert len({ln.get_linestyle() for ln in lines}) == 3
+    assert all(ax.get_xlabel().endswith("(km)") and ax.get_ylabel().endswith("(km)")
+               for ax in fig.axes)
+    assert fig._suptitle is not None and (tmp_path / "fig.png").stat().st_size > 20_000
+    real_close(fig)
+
+
+@pytest.mark.slow
 def test_demo_with_plot(tmp_path):
     pytest.importorskip("matplotlib")
     fig = tmp_path / "demo.png"
