@@ -11,7 +11,8 @@ inputs (one process each, back to back on the same machine):
 Part 1: accepted steps for one orbit (41 outputs) of one follower (0.1, 1, 0.2 km;
 1e-4, -2e-4, 1e-4 km/s), started at perigee or apogee, in LEO and at e = 0.74 and 0.999
 (perigee 6687 km). Part 2: the benchmark shape of bench_propagate (LEO 700 km, 10 orbits,
-outputs once per orbit, N followers on a 5 km PCO from Hill/CW), best of 7 calls.
+outputs once per orbit, N followers on a 5 km PCO from Hill/CW), best of 7 calls. Part 3:
+the per-call overhead of `propagate` (2 outputs 1 s apart, one follower), best of 200.
 """
 
 import sys
@@ -64,7 +65,21 @@ def cost_table(ns=(1, 100, 1000)):
         print(f"N = {n:5d}: steps {int(traj.num_steps):4d}, best {best * 1e3:8.2f} ms", flush=True)
 
 
+def overhead():
+    leader0 = np.asarray(fj.leader_from_elements(7078.137, 1e-3, 0.9, 0.3, 0.5, 0.0))
+    rel0 = np.array([[0.1, 1.0, 0.2, 1e-4, -2e-4, 1e-4]])
+    ts = np.array([0.0, 1.0])
+    fj.propagate(leader0, rel0, ts).relative.block_until_ready()
+    best = np.inf
+    for _ in range(200):
+        start = time.perf_counter()
+        fj.propagate(leader0, rel0, ts).relative.block_until_ready()
+        best = min(best, time.perf_counter() - start)
+    print(f"per-call overhead: best {best * 1e3:.2f} ms")
+
+
 if __name__ == "__main__":
     print(fj.__file__)
     steps_table(int(sys.argv[1]) if len(sys.argv) > 1 else 1_000_000)
     cost_table()
+    overhead()
