@@ -96,7 +96,7 @@ class _FormationNorm(eqx.Module):
     follower's relative to its own separation, positions in km and velocities in km
     times the mean motion. The step is sized for the worst satellite, so a close
     follower is never controlled by the leader's tolerance. `at_state` rebuilds the
-    scales from the current states of a step.
+    scales from the current states of a step (see _FOLLOWER_GROWTH).
     """
 
     leader_scale: Array
@@ -104,17 +104,17 @@ class _FormationNorm(eqx.Module):
     rtol: float
     atol: float
     mean_motion: Array
+    initial_separation: Array
 
     def at_state(self, y0: FormationState, y1: FormationState) -> "_FormationNorm":
         # One square root per follower: the larger squared separation of the step's ends.
+        # Scales only choose step sizes, so no derivative flows through them.
+        y0, y1 = jax.lax.stop_gradient((y0, y1))
         sep2 = jnp.maximum(jnp.sum(y0.relative[:3] ** 2, axis=0),
                            jnp.sum(y1.relative[:3] ** 2, axis=0))
-        position_scale = _position_scale(jnp.sqrt(sep2), self.rtol, self.atol)
-        leader = jnp.where(y0.leader[0] > y1.leader[0], y0.leader, y1.leader)
+        sep = jnp.maximum(self.initial_separation, jnp.sqrt(sep2) / _FOLLOWER_GROWTH)
         return eqx.tree_at(
-            lambda s: (s.leader_scale, s.position_scale),
-            self,
-            (leader_error_scale(leader, self.rtol), position_scale),
+            lambda s: s.position_scale, self, _position_scale(sep, self.rtol, self.atol)
         )
 
     def __call__(self, err: FormationState):
@@ -136,16 +136,16 @@ def leader_error_scale(leader0, rtol):
 
 
 class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
-    """PID control whose error scales are taken from the current state of each step.
+    """PID control whose error scales are rebuilt from the states of each step, through
+    `norm.at_state(y0, y1)` where the norm has it (else the norm is used as built).
 
-    With the scale fixed at t0, an orbit started at perigee measures its apogee errors
-    against the perigee radius: at e = 0.999 that is ~2000x too strict and the solve
-    grinds through max_steps; likewise a follower's separation, which grows ~2000-fold
-    from perigee to apogee there (that, measured, is what costs the steps). Each step
-    here rebuilds the scales from the step's end with the larger leader radius: through
-    `norm.at_state(y0, y1)` where the norm has it, else by rescaling
-    `norm.leader_scale` (with `norm.rtol`). The initial step selection keeps the scales
-    of the initial state.
+    With the followers' scales fixed at t0, an orbit at e = 0.999 started at perigee
+    measures a follower's apogee errors against its perigee separation, ~2000x smaller:
+    the solve ground through 1e6 steps (from apogee, likewise through perigee). The
+    leader's scale stays fixed at t0: measured, it is not what costs the steps (with the
+    followers loosened, e = 0.999 takes 510 steps from perigee and 399 from apogee), and
+    rebuilding it per step made the finite-difference sensitivity checks noisier. The
+    initial step selection uses the scales of the initial state.
     """
 
     controller: diffrax.PIDController
@@ -167,11 +167,6 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         norm = self.controller.norm
         if hasattr(norm, "at_state"):
             norm = norm.at_state(y0, y1_candidate)
-        else:
-            leader = jnp.where(y0.leader[0] > y1_candidate.leader[0], y0.leader,
-                               y1_candidate.leader)
-            norm = eqx.tree_at(lambda n: n.leader_scale, norm,
-                               leader_error_scale(leader, norm.rtol))
         controller = eqx.tree_at(lambda c: c.norm, self.controller, norm)
         return controller.adapt_step_size(t0, t1, y0, y1_candidate, args, y_error,
                                           error_order, controller_state)
@@ -179,7 +174,7 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
 
 def step_controller(norm, ts, step_to_outputs):
     """PID control on `norm` of the raw error (atol=1, rtol=0 hand it over unscaled; the
-    norm applies each satellite's own scales, the leader's from its current state),
+    norm applies each satellite's own scales, rebuilt per step where it can),
     optionally ending steps on `ts`."""
     controller = _CurrentStateScales(
         diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm)
@@ -191,18 +186,23 @@ def step_controller(norm, ts, step_to_outputs):
     return controller
 
 
-# Followers are controlled at half of rtol relative to their current separation: an
-# error made where the separation is large (apogee) is carried to where it is small
-# (perigee). At e = 0.74 and 50 km the default then holds 1 mm with a margin (1.1 mm with
-# the full rtol); LEO step counts do not change (the leader limits the step there).
-_FOLLOWER_RTOL_FRACTION = 0.7
+# A follower's error is controlled relative to its initial separation until that has
+# grown 50-fold, then relative to a fiftieth of its current one. Near-circular and
+# moderately eccentric formations (bounded ones at e = 0.74 swing ~7-fold; a follower
+# drifting ~30 km per LEO orbit from 1 km) keep the fixed scale, and with it their
+# accuracy, step counts and smooth dependence on the inputs (finite differences through
+# the solve). At e = 0.999 the separation grows ~2000-fold from perigee to apogee: a
+# fixed scale needed 8e5 steps per orbit, this 1.6e4 (a tenth instead of a fiftieth:
+# 4e3, but the FD checks of tests/test_sensitivity.py then see the looser drifting
+# follower's step pattern change, at 1e-5 of the derivative).
+_FOLLOWER_GROWTH = 50.0
 
 
 def _position_scale(sep, rtol, atol):
     # Velocities are scaled by the mean motion times this (see _FormationNorm): a
     # velocity error dv shifts the follower's semi-major axis and so grows into
     # along-track drift ~ dv / n per orbit.
-    return _FOLLOWER_RTOL_FRACTION * rtol * sep + atol
+    return rtol * sep + atol
 
 
 def _adjoint(adjoint):
@@ -220,12 +220,10 @@ def _adjoint(adjoint):
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
                      progress_meter, dt0, step_to_outputs):
+    sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
     norm = _FormationNorm(
-        leader_error_scale(leader0, rtol),
-        _position_scale(jnp.linalg.norm(rel0[:, :3], axis=-1), rtol, atol),
-        rtol,
-        atol,
-        leader_mean_motion(leader0, body),
+        leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
+        leader_mean_motion(leader0, body), sep0,
     )
     controller = step_controller(norm, ts, step_to_outputs)
     # Followers are stored (6, N) inside the solve: each state component is then
@@ -398,9 +396,9 @@ def propagate(
       `atol` is unused, since a linear model has no separation scale.
     - `body`: central body constants; differentiable.
     - `rtol`: relative accuracy of each step, 0 < rtol < 1: for the leader relative to
-      its current orbit (r, v, h, 1 rad), for each follower relative to half its current
-      separation. Scaling on the current state keeps highly eccentric orbits cheap
-      from any starting point.
+      its orbit (r, v, h, 1 rad), for each follower relative to its initial separation
+      or a fiftieth of its current one, whichever is larger. Following the current
+      separation keeps highly eccentric orbits affordable from any starting point.
     - `atol`: floor on each follower's per-step position error, km, >= 0 (velocities
       use the same times the mean motion); 0 only if no follower starts at the leader.
     - `solver`: a diffrax solver; default `diffrax.Dopri8()`.

@@ -593,7 +593,7 @@ def test_below_surface_under_jit_raises_at_run_time():
 @pytest.mark.parametrize("nu", [0.0, np.pi], ids=["perigee", "apogee"])
 def test_very_eccentric_orbit_from_perigee_or_apogee(nu):
     """e = 0.999 (perigee 6687 km) over one orbit: with error scales fixed at t0 this
-    took over 8e5 steps from either end; scaled on the current state, about 1e3. The
+    took over 8e5 steps from either end; scaled on the current state, a few 1e3. The
     result is checked against the ECI truth (scipy DOP853 of the follower's offset)."""
     a, e = 6687.0 / 0.001, 0.999
     r_l, v_l = ref.kepler_to_eci(a, e, 0.9, 0.3, 0.5, nu)
