@@ -1,5 +1,6 @@
 """Propagation of a leader and its followers with diffrax."""
 
+import contextlib
 import functools
 from typing import Literal
 
@@ -10,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._body import EARTH, Body
+from ._body import EARTH, Body, check_body
 from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
 from ._elements import leader_mean_motion
@@ -18,7 +19,12 @@ from ._frames import check_leader
 from ._relative import eci_from_relative
 from ._validate import (
     array_namespace,
+    check_atol,
+    check_dt0,
     check_last_axis,
+    check_max_steps,
+    check_rtol,
+    floor_tolerances,
     host_values,
     require,
     require_finite,
@@ -45,6 +51,14 @@ class Trajectory(eqx.Module):
     - `num_steps`: accepted solver steps (scalar int).
     - `result`: a `diffrax.RESULTS` value; `diffrax.RESULTS.successful` unless the
       solve failed and `throw=False` was passed.
+    - `surface_time`: per follower, `(*N)`, the time (s) at which it first went below the
+      body's surface, `inf` if it never did (see `below_surface`).
+    - `leader_surface_time`: the same for the leader (scalar).
+
+    Surface crossings are found from the output times: the time is interpolated
+    linearly in altitude between the last output above the surface and the first below
+    it. A dip between two outputs is not seen, so use outputs fine enough to resolve the
+    passes that matter.
     """
 
     ts: Float[Array, " T"]
@@ -52,11 +66,19 @@ class Trajectory(eqx.Module):
     relative: Float[Array, "T *N 6"]  # noqa: F821
     num_steps: Int[Array, ""]
     result: diffrax.RESULTS
+    surface_time: Float[Array, "*N"] | None = None  # noqa: F821
+    leader_surface_time: Float[Array, ""] | None = None
 
     @property
     def succeeded(self):
         """Boolean array: True where the solve reached the final time."""
         return self.result == diffrax.RESULTS.successful
+
+    @property
+    def below_surface(self):
+        """Boolean `(*N)`: True for each follower that went below the body's surface at
+        an output time, or whose leader did."""
+        return jnp.isfinite(self.surface_time) | jnp.isfinite(self.leader_surface_time)
 
     def separation(self) -> Float[Array, "T *N"]:  # noqa: F821
         """Distance of each follower from the leader, km."""
@@ -76,16 +98,38 @@ class _FormationNorm(eqx.Module):
     """Error norm for the step-size controller, in each satellite's own units.
 
     The leader's error is measured relative to its orbit (r, v, h, and radians); each
-    follower's relative to its own separation. The step is sized for the worst
-    satellite, so a close follower is never controlled by the leader's tolerance.
+    follower's relative to its own separation, positions in km and velocities in km
+    times the mean motion. The step is sized for the worst satellite, so a close
+    follower is never controlled by the leader's tolerance. `at_state` rebuilds the
+    scales from the current states of a step (see _FOLLOWER_GROWTH).
     """
 
     leader_scale: Array
-    relative_scale: Array
+    position_scale: Array  # (N,), km
+    rtol: float
+    atol: float
+    mean_motion: Array
+    initial_separation: Array
+
+    def at_state(self, y0: FormationState, y1: FormationState) -> "_FormationNorm":
+        # One square root per follower: the larger squared separation of the step's ends.
+        # Scales only choose step sizes, so no derivative flows through them.
+        y0, y1 = jax.lax.stop_gradient((y0, y1))
+        sep2 = jnp.maximum(jnp.sum(y0.relative[:3] ** 2, axis=0),
+                           jnp.sum(y1.relative[:3] ** 2, axis=0))
+        sep = jnp.maximum(self.initial_separation, jnp.sqrt(sep2) / _FOLLOWER_GROWTH)
+        return eqx.tree_at(
+            lambda s: s.position_scale, self, _position_scale(sep, self.rtol, self.atol)
+        )
 
     def __call__(self, err: FormationState):
         leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
-        followers = jnp.sqrt(jnp.mean((err.relative / self.relative_scale) ** 2, axis=0))
+        # Followers are (6, N) inside the solve.
+        inv = 1 / self.position_scale
+        inv_v = inv / self.mean_motion
+        pos2 = jnp.sum(err.relative[:3] ** 2, axis=0) * inv**2
+        vel2 = jnp.sum(err.relative[3:] ** 2, axis=0) * inv_v**2
+        followers = jnp.sqrt((pos2 + vel2) / 6)
         return jnp.maximum(leader, jnp.max(followers, initial=0.0))
 
 
@@ -96,26 +140,76 @@ def leader_error_scale(leader0, rtol):
     return rtol * jnp.stack([r, h / r, h, one, one, one])
 
 
-def step_controller(norm, ts, step_to_outputs):
+class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
+    """PID control whose error scales are rebuilt from the states of each step, through
+    `norm.at_state(y0, y1)` where the norm has it (else the norm is used as built).
+
+    With the followers' scales fixed at t0, an orbit at e = 0.999 started at perigee
+    measures a follower's apogee errors against its perigee separation, ~2000x smaller:
+    the solve ground through 1e6 steps (from apogee, likewise through perigee). The
+    leader's scale stays fixed at t0: measured, it is not what costs the steps (with the
+    followers loosened, e = 0.999 takes 510 steps from perigee and 399 from apogee), and
+    rebuilding it per step made the finite-difference sensitivity checks noisier. The
+    initial step selection uses the scales of the initial state.
+    """
+
+    controller: diffrax.PIDController
+    rtol: float = 0.0
+    atol: float = 1.0
+
+    @property
+    def norm(self):
+        return self.controller.norm
+
+    def wrap(self, direction):
+        return eqx.tree_at(lambda s: s.controller, self, self.controller.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        return self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
+                        controller_state):
+        norm = self.controller.norm
+        if hasattr(norm, "at_state"):
+            norm = norm.at_state(y0, y1_candidate)
+        controller = eqx.tree_at(lambda c: c.norm, self.controller, norm)
+        return controller.adapt_step_size(t0, t1, y0, y1_candidate, args, y_error,
+                                          error_order, controller_state)
+
+
+def step_controller(norm, ts, step_to_outputs, jump_ts=None):
     """PID control on `norm` of the raw error (atol=1, rtol=0 hand it over unscaled; the
-    norm applies each satellite's own scales), optionally ending steps on `ts`."""
-    controller = diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm)
-    if step_to_outputs:
+    norm applies each satellite's own scales, rebuilt per step where it can),
+    optionally ending steps on `ts` and on the discontinuities `jump_ts`."""
+    controller = _CurrentStateScales(
+        diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm)
+    )
+    if step_to_outputs or jump_ts is not None:
         # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
         # alone costs millimetres. Ending steps on the output times avoids it.
-        controller = diffrax.ClipStepSizeController(controller, step_ts=ts)
+        controller = diffrax.ClipStepSizeController(
+            controller, step_ts=ts if step_to_outputs else None, jump_ts=jump_ts
+        )
     return controller
 
 
-def _error_scales(leader0, rel0, body, rtol, atol):
-    leader_scale = leader_error_scale(leader0, rtol)
-    # Follower velocities are scaled by the mean motion: a velocity error dv shifts the
-    # follower's semi-major axis and so grows into along-track drift ~ dv / n per orbit.
-    n = leader_mean_motion(leader0, body)
-    sep = jnp.linalg.norm(rel0[:, :3], axis=-1)
-    pos = rtol * sep + atol
-    relative_scale = jnp.stack([pos, pos, pos, pos * n, pos * n, pos * n], axis=0)
-    return leader_scale, relative_scale
+# A follower's error is controlled relative to its initial separation until that has
+# grown 50-fold, then relative to a fiftieth of its current one. Near-circular and
+# moderately eccentric formations (bounded ones at e = 0.74 swing ~7-fold; a follower
+# drifting ~30 km per LEO orbit from 1 km) keep the fixed scale, and with it their
+# accuracy, step counts and smooth dependence on the inputs (finite differences through
+# the solve). At e = 0.999 the separation grows ~2000-fold from perigee to apogee: a
+# fixed scale needed 8e5 steps per orbit, this 1.6e4 (a tenth instead of a fiftieth:
+# 4e3, but the FD checks of tests/test_sensitivity.py then see the looser drifting
+# follower's step pattern change, at 1e-5 of the derivative).
+_FOLLOWER_GROWTH = 50.0
+
+
+def _position_scale(sep, rtol, atol):
+    # Velocities are scaled by the mean motion times this (see _FormationNorm): a
+    # velocity error dv shifts the follower's semi-major axis and so grows into
+    # along-track drift ~ dv / n per orbit.
+    return rtol * sep + atol
 
 
 def _adjoint(adjoint):
@@ -133,21 +227,19 @@ def _adjoint(adjoint):
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
                      progress_meter, dt0, step_to_outputs, disturbance=None):
-    leader_scale, relative_scale = _error_scales(leader0, rel0, body, rtol, atol)
-    controller = step_controller(
-        _FormationNorm(leader_scale, relative_scale), ts, step_to_outputs
+    sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
+    norm = _FormationNorm(
+        leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
+        leader_mean_motion(leader0, body), sep0,
     )
-    field, args = functools.partial(formation_field, follower_axis=1), body
+    field, args, jumps = functools.partial(formation_field, follower_axis=1), body, None
     if disturbance is not None:
         field = functools.partial(disturbed_formation_field, follower_axis=1)
         args = (body, disturbance)
         jumps = disturbance.jump_times()
-        if jumps is not None:
-            # Steps end on the jumps of piecewise-constant thrust.
-            controller = diffrax.ClipStepSizeController(
-                getattr(controller, "controller", controller),
-                step_ts=ts if step_to_outputs else None, jump_ts=jumps.astype(ts.dtype),
-            )
+        # Steps end on the jumps of piecewise-constant thrust.
+        jumps = None if jumps is None else jumps.astype(ts.dtype)
+    controller = step_controller(norm, ts, step_to_outputs, jumps)
     # Followers are stored (6, N) inside the solve: each state component is then
     # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
@@ -166,7 +258,71 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         progress_meter=progress_meter,
     )
     relative = jnp.swapaxes(sol.ys.relative, -1, -2)
-    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result
+    surface = surface_times(sol.ts, sol.ys.leader, relative, body.radius)
+    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result, surface
+
+
+def _first_below(ts, radius_t, body_radius):
+    """First time at which radius_t (T, ...) drops to the body's radius, interpolated
+    linearly in altitude from the previous output; inf where it never does."""
+    alt = radius_t - body_radius
+    below = alt <= 0
+    k = jnp.argmax(below, axis=0)
+    hit = jnp.any(below, axis=0)
+    prev = jnp.maximum(k - 1, 0)
+    a0 = jnp.take_along_axis(alt, prev[None], axis=0)[0]
+    a1 = jnp.take_along_axis(alt, k[None], axis=0)[0]
+    t0, t1 = ts[prev], ts[k]
+    frac = jnp.where(a0 > a1, a0 / jnp.where(a0 > a1, a0 - a1, 1.0), 0.0)
+    t = jnp.where(k > 0, t0 + jnp.clip(frac, 0.0, 1.0) * (t1 - t0), t1)
+    return jnp.where(hit, t, jnp.inf)
+
+
+def surface_times(ts, leader, relative, body_radius):
+    """(per-follower, leader) first times below the surface; `relative` is (T, N, 6)."""
+    r_l = leader[:, 0]
+    r_f = jnp.sqrt(
+        (r_l[:, None] + relative[..., 0]) ** 2 + relative[..., 1] ** 2 + relative[..., 2] ** 2
+    )
+    return _first_below(ts, r_f, body_radius), _first_below(ts, r_l, body_radius)
+
+
+_surface_times = jax.jit(surface_times)
+
+
+def _raise_if_below_surface(traj: "Trajectory", body: Body):
+    t_f, t_l = traj.surface_time, traj.leader_surface_time
+    if isinstance(t_f, jax.core.Tracer) or isinstance(t_l, jax.core.Tracer):
+        hit = jnp.any(jnp.isfinite(t_f)) | jnp.isfinite(t_l)
+        return eqx.tree_at(
+            lambda t: t.relative,
+            traj,
+            eqx.error_if(
+                traj.relative,
+                hit,
+                "propagate: a follower or the leader went below the body's surface during "
+                "the run (pass throw=False to get the trajectory, with "
+                "Trajectory.surface_time)",
+            ),
+        )
+    t_f, t_l = np.atleast_1d(np.asarray(t_f)), float(np.asarray(t_l))
+    radius = "" if isinstance(body.radius, jax.core.Tracer) else f" {float(body.radius):.6g} km"
+    if np.isfinite(t_l):
+        raise eqx.EquinoxRuntimeError(
+            f"propagate: the leader went below the body's surface{radius} at "
+            f"t = {t_l:.6g} s (from the output times). Pass throw=False to get the "
+            "trajectory, with Trajectory.surface_time and leader_surface_time."
+        )
+    hit = np.flatnonzero(np.isfinite(t_f))
+    if hit.size:
+        which = ", ".join(f"follower {int(j)} at t = {t_f[j]:.6g} s" for j in hit[:5])
+        more = f" (and {hit.size - 5} more)" if hit.size > 5 else ""
+        raise eqx.EquinoxRuntimeError(
+            f"propagate: {which}{more} went below the body's surface{radius}; "
+            "times from the output times. Pass throw=False to get the trajectory, with "
+            "Trajectory.surface_time."
+        )
+    return traj
 
 
 def check_times(ts):
@@ -191,6 +347,30 @@ def check_relative(rel0, leader0, body, name="rel0"):
     r_f = xp.sqrt((r + vals[..., 0]) ** 2 + vals[..., 1] ** 2 + vals[..., 2] ** 2)
     vals = require(
         vals, r_f <= body.radius, f"{name}: follower is inside the body, radius r_j (km)", shown=r_f
+    )
+    # A follower at rest in ECI (or moving radially) falls through the centre, where the
+    # field is singular: the solve would grind to max_steps. Its ECI state in LVLH axes:
+    # r_f = (r + x, y, z), v_f = (vx, h / r, 0) + rho' + w x rho.
+    xp = array_namespace(vals, leader0, body.mu, body.radius, body.j2)
+    lead = host_values(leader0) if xp is np else leader0
+    r, vx, h, inc, theta = lead[0], lead[1], lead[2], lead[4], lead[5]
+    w_z = h / r**2
+    w_x = -body.k_j2 * xp.sin(2 * inc) * xp.sin(theta) / (h * r**3)
+    x, y, z, dx, dy, dz = (vals[..., k] for k in range(6))
+    pos = xp.stack([r + x, y, z], axis=-1)
+    vel = xp.stack([vx + dx - w_z * y, h / r + dy + w_z * x - w_x * z, dz + w_x * y], axis=-1)
+    h_f = xp.linalg.norm(xp.cross(pos, vel), axis=-1)
+    # Relative to |r_j| times the leader's speed too, so that an ECI velocity that is
+    # zero up to rounding (a few 1e-16 km/s) still counts as zero.
+    speed = xp.linalg.norm(vel, axis=-1) + xp.hypot(vx, h / r)
+    bound = 1e-9 * xp.linalg.norm(pos, axis=-1) * speed
+    vals = require(
+        vals,
+        h_f <= bound,
+        f"{name}: the follower's ECI orbit is rectilinear (ECI velocity zero or along its "
+        "position, so it falls through the centre); its angular momentum |r_j x v_j| must "
+        "be > 0 km^2/s",
+        shown=h_f,
     )
     return rel0 if xp is np else vals
 
@@ -230,16 +410,24 @@ def propagate(
       follower's per-step error relative to its own separation (see `linear_stm`) and
       `atol` is unused, since a linear model has no separation scale.
     - `body`: central body constants; differentiable.
-    - `rtol`: relative accuracy of each step, for the leader relative to its orbit (r,
-      v, h, 1 rad) and for each follower relative to its own initial separation.
-    - `atol`: floor on each follower's per-step position error, km (velocities use the
-      same times the mean motion).
+    - `rtol`: relative accuracy of each step, 0 < rtol < 1: for the leader relative to
+      its orbit (r, v, h, 1 rad), for each follower relative to its initial separation
+      or a fiftieth of its current one, whichever is larger. Following the current
+      separation keeps highly eccentric orbits affordable from any starting point.
+    - `atol`: floor on each follower's per-step position error, km, >= 0 (velocities
+      use the same times the mean motion); 0 only if no follower starts at the leader.
     - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
-    - `max_steps`: the solve fails (see `throw`) if it needs more steps.
+    - `max_steps`: a positive integer; the solve fails (see `throw`) if it needs more
+      steps.
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
       `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`.
-    - `throw`: raise if the solve fails. With `throw=False` a failed solve returns a
-      trajectory whose `result` says so (its states after the failure are not valid).
+      `jax.jacfwd` at the default raises a `TypeError` saying to pass
+      `adjoint="forward"`.
+    - `throw`: raise if the solve fails or a satellite goes below the body's surface at
+      an output time (`equinox.EquinoxRuntimeError`, naming the follower and the time).
+      With `throw=False` the trajectory is returned: `result` says whether the solve
+      failed (its states after a failure are not valid), `surface_time` and
+      `below_surface` whether and when each follower went below the surface.
     - `progress_meter`: e.g. `diffrax.TqdmProgressMeter()` for long runs.
     - `dt0`: initial step, s; chosen automatically by default.
     - `step_to_outputs`: end solver steps exactly on the output times (default), so every
@@ -256,12 +444,28 @@ def propagate(
 
     **Returns:** a `Trajectory`.
 
+    **Errors.** Every argument is checked before anything is compiled: a bad option or
+    a bad concrete value raises `ValueError` naming the argument, the value and the
+    valid range (for arrays, also the index). Values traced by a user's `jit`, `vmap`
+    or `grad` cannot be quoted; they are checked with `equinox.error_if`, which raises
+    `equinox.EquinoxRuntimeError` with the same description when the computation runs
+    (under `jax.jit`, JAX may wrap it in its own runtime error carrying that text).
+
+    **float32** inputs warn (`LowPrecisionWarning`, with the error to expect: ~2 % of
+    the separation per orbit) and the tolerances are raised to at least rtol = 1e-5 and
+    atol = 1e-8 km, the most float32 can resolve, so the solver does not grind.
+
     The solve is jit-compiled here; repeated calls with the same shapes, dtypes and
     static options do not recompile. It is differentiable in `leader0`, `rel0` and
     `body` and may be vmapped over scenarios.
     """
     if model not in ("nonlinear", "linear"):
         raise ValueError(f"model must be 'nonlinear' or 'linear', got {model!r}")
+    # Options first: all are host values, so a bad one costs no tracing or compilation.
+    rtol, atol = check_rtol(rtol), check_atol(atol)
+    max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
+    adjoint_ = _adjoint(adjoint)
+    body = check_body(body)
     leader0 = jnp.asarray(leader0)
     rel0 = jnp.asarray(rel0)
     if leader0.shape != (6,):
@@ -273,7 +477,10 @@ def propagate(
     ts = check_times(ts)
     single = rel0.ndim == 1
     rel = rel0[None] if single else rel0
+    if model == "nonlinear" and atol == 0.0:
+        rel = _check_separation_for_zero_atol(rel)
     dtype = jnp.result_type(leader0, rel, ts)
+    rtol, atol = floor_tolerances(dtype, rtol, atol)
     # Casting also drops weak types, which would otherwise give filter_jit a new
     # signature; arrays that are already strongly typed in `dtype` skip the dispatch.
     leader0, rel, ts = (
@@ -287,22 +494,51 @@ def propagate(
         traced = isinstance(ts, jax.core.Tracer)
         span = None if traced else (float(ts[0]), float(ts[-1]))
         disturbance = check_disturbance(disturbance, rel.shape[0], span)
-    if model == "linear":
-        from ._linear import _apply_stm, _solve_stm  # _linear imports this module
+    meter = progress_meter or diffrax.NoProgressMeter()
+    with _forward_mode_hint(adjoint):
+        if model == "linear":
+            from ._linear import _apply_stm, _solve_stm  # _linear imports this module
 
-        ts_out, leader, stm, num_steps, result = _solve_stm(
-            leader0, ts, body, float(rtol), solver, max_steps, _adjoint(adjoint), throw,
-            progress_meter or diffrax.NoProgressMeter(), dt0, bool(step_to_outputs),
-        )
-        relative = _apply_stm(stm, rel)
-        if single:
-            relative = relative[:, 0]
-        return Trajectory(ts_out, leader, relative, num_steps, result)
-    ts_out, leader, relative, num_steps, result = _solve_nonlinear(
-        leader0, rel, ts, body, float(rtol), float(atol), solver, max_steps,
-        _adjoint(adjoint), throw, progress_meter or diffrax.NoProgressMeter(), dt0,
-        bool(step_to_outputs), disturbance,
-    )
+            ts_out, leader, stm, num_steps, result = _solve_stm(
+                leader0, ts, body, rtol, solver, max_steps, adjoint_, throw, meter, dt0,
+                bool(step_to_outputs),
+            )
+            relative = _apply_stm(stm, rel)
+            t_f, t_l = _surface_times(ts_out, leader, relative, body.radius)
+        else:
+            ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
+                leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_, throw,
+                meter, dt0, bool(step_to_outputs), disturbance,
+            )
     if single:
-        relative = relative[:, 0]
-    return Trajectory(ts_out, leader, relative, num_steps, result)
+        relative, t_f = relative[:, 0], t_f[0]
+    traj = Trajectory(ts_out, leader, relative, num_steps, result, t_f, t_l)
+    if throw:
+        traj = _raise_if_below_surface(traj, body)
+    return traj
+
+
+def _check_separation_for_zero_atol(rel):
+    sep = array_namespace(rel).linalg.norm(host_values(rel)[:, :3], axis=-1)
+    return require(
+        rel,
+        sep <= 0,
+        "atol=0 needs every follower at a nonzero separation (its error is controlled "
+        "relative to it): pass atol > 0 km, or move the follower; rel0 separation (km)",
+        shown=sep,
+    )
+
+
+@contextlib.contextmanager
+def _forward_mode_hint(adjoint):
+    """Turn JAX's message for jvp of the default (reverse-mode) adjoint into advice."""
+    try:
+        yield
+    except TypeError as err:
+        if "forward-mode autodiff" not in str(err) or not isinstance(adjoint, str):
+            raise
+        raise TypeError(
+            f"propagate(adjoint={adjoint!r}) supports reverse-mode autodiff (jax.grad, "
+            "jax.vjp, jax.jacrev) only; for jax.jvp, jax.jacfwd or jax.hessian pass "
+            "adjoint='forward'."
+        ) from err
