@@ -168,7 +168,10 @@ def demo(args) -> int:
         f"orbit; {args.orbits} orbits, nonlinear J2 model, float64."
     )
     start = time.perf_counter()
-    traj = fj.propagate(leader0, rel0, ts, progress_meter=diffrax.TqdmProgressMeter())
+    # A progress bar is a host callback, which keeps the solve out of the persistent
+    # compilation cache: shown only for runs long enough to need it.
+    meter = diffrax.TqdmProgressMeter() if args.orbits > 50 else None
+    traj = fj.propagate(leader0, rel0, ts, progress_meter=meter)
     traj.relative.block_until_ready()
     elapsed = time.perf_counter() - start
     rows, leader_drift = _table(traj, fj, np)
@@ -282,8 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--followers", type=integer(1, MAX_FOLLOWERS), default=4,
                    help=f"number of followers, 1 to {MAX_FOLLOWERS} (default 4)")
     p.add_argument("--orbits", type=integer(2, MAX_DEMO_ORBITS), default=10,
-                   help=f"orbits to propagate, 2 to {MAX_DEMO_ORBITS} (default 10); a progress "
-                   "bar shows long runs")
+                   help=f"orbits to propagate, 2 to {MAX_DEMO_ORBITS} (default 10); a progress bar "
+                   "shows runs over 50 orbits")
     p.add_argument("--plot", metavar="FILE", type=plot_path,
                    help="write a figure of the relative orbits (needs matplotlib)")
     p.add_argument("--drag", action="store_true",

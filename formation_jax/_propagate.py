@@ -2,6 +2,7 @@
 
 import contextlib
 import functools
+import sys
 from typing import Literal
 
 import diffrax
@@ -226,7 +227,9 @@ def _adjoint(adjoint):
 
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
-                     progress_meter, dt0, step_to_outputs, disturbance=None):
+                     progress_meter, dt0, step_to_outputs, disturbance=None,
+                     host_checked=False):
+    del host_checked  # static: keeps the callback-free trace apart in jit's cache
     sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
     norm = _FormationNorm(
         leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
@@ -506,16 +509,52 @@ def propagate(
             relative = _apply_stm(stm, rel)
             t_f, t_l = _surface_times(ts_out, leader, relative, body.radius)
         else:
-            ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
-                leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_, throw,
-                meter, dt0, bool(step_to_outputs), disturbance,
-            )
+            host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
+            with _in_graph_checks_off(host_checked):
+                ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
+                    leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_,
+                    throw and not host_checked, meter, dt0, bool(step_to_outputs),
+                    disturbance, host_checked,
+                )
+            if throw and host_checked and result != diffrax.RESULTS.successful:
+                raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
     if single:
         relative, t_f = relative[:, 0], t_f[0]
     traj = Trajectory(ts_out, leader, relative, num_steps, result, t_f, t_l)
     if throw:
         traj = _raise_if_below_surface(traj, body)
     return traj
+
+
+def _all_concrete(*trees) -> bool:
+    leaves = jax.tree_util.tree_leaves(trees)
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves) and not any(
+        isinstance(m, diffrax.TqdmProgressMeter) for m in trees
+    )
+
+
+@contextlib.contextmanager
+def _in_graph_checks_off(active: bool):
+    """Trace the solve without equinox's in-graph runtime checks (host callbacks).
+
+    JAX does not write programs with host callbacks to its persistent compilation cache,
+    and diffrax puts such checks (of `saveat.ts`, `dt0`, ...) in every solve. When every
+    input is concrete, `propagate` has already checked them all on the host and reads
+    the solver's `result` there, so the in-graph copies are traced in equinox's "nan"
+    mode, which has no callback: the compiled solve is then cached across processes
+    (`fj.enable_compilation_cache`). This sets equinox's module-level default for the
+    duration of the trace only; where that private name is absent (another equinox
+    version) nothing changes and the solve is merely not cacheable.
+    """
+    errors = sys.modules.get("equinox._errors")
+    if not active or getattr(errors, "EQX_ON_ERROR", None) != "raise":
+        yield
+        return
+    errors.EQX_ON_ERROR = "nan"
+    try:
+        yield
+    finally:
+        errors.EQX_ON_ERROR = "raise"
 
 
 def _check_separation_for_zero_atol(rel):
