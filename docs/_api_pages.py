@@ -10,16 +10,12 @@ PACKAGE = ROOT / "formation_jax"
 
 
 def public_names() -> dict[str, str]:
-    """name -> private module ("_propagate"), read from the TYPE_CHECKING block of the
-    package's __init__.py (the same table the package's lazy __getattr__ uses)."""
-    tree = ast.parse((PACKAGE / "__init__.py").read_text(encoding="utf-8"))
-    table = {}
-    for node in tree.body:
-        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
-            for imp in node.body:
-                for alias in imp.names:
-                    table[alias.asname or alias.name] = imp.module
-    return table
+    """name -> private module ("_propagate"): the table the package's lazy __getattr__
+    uses (read from the TYPE_CHECKING block of its __init__.py; importing the package
+    does not import JAX)."""
+    import formation_jax
+
+    return formation_jax._public_names()
 
 
 def module_summary(module: str) -> str:

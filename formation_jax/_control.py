@@ -19,10 +19,10 @@ from jaxtyping import Array, ArrayLike, Float
 from ._body import EARTH, Body
 from ._dynamics import leader_derivative
 from ._elements import leader_mean_motion
-from ._frames import check_leader
+from ._frames import check_leader0
 from ._linear import system_matrix
 from ._propagate import check_times, leader_error_scale
-from ._validate import warn_if_low_precision
+from ._validate import check_rtol
 
 
 def control_matrix(dtype=float) -> Float[Array, "6 3"]:
@@ -152,15 +152,9 @@ def discretize_control(
     **Returns:** a `DiscreteControl`: x_k+1 = phi[k] x_k + gamma[k] u_k for an LVLH
     acceleration u_k (km/s^2) held constant on [ts[k], ts[k+1]].
     """
-    leader0 = jnp.asarray(leader0)
-    if leader0.shape != (6,):
-        raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
-    warn_if_low_precision(leader0, "leader0")
-    leader0 = check_leader(leader0, body, "leader0")
+    leader0 = check_leader0(leader0, body)
     ts = check_times(ts)
-    rtol = float(rtol)
-    if not rtol > 0:
-        raise ValueError(f"rtol must be > 0, got {rtol}")
+    rtol = check_rtol(rtol)
     dtype = jnp.result_type(leader0, ts)
     leader0, ts = leader0.astype(dtype), ts.astype(dtype)
     leaders, phi, gamma = _discretize(leader0, ts, body, rtol, int(max_steps))

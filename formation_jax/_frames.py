@@ -12,6 +12,7 @@ from ._validate import (
     host_values,
     require,
     require_finite,
+    warn_if_low_precision,
 )
 
 
@@ -96,6 +97,16 @@ def check_not_rectilinear(r, v, name: str = "v"):
         "angular momentum |r x v| must be > 0 km^2/s",
         shown=h,
     )
+
+
+def check_leader0(leader0, body: Body, name: str = "leader0"):
+    """An entry point's single leader state: shape (6,), a float32 warning, the value
+    checks of `check_leader`; returns it as an array."""
+    leader0 = jnp.asarray(leader0)
+    if leader0.shape != (6,):
+        raise ValueError(f"{name} must have shape (6,), got shape {leader0.shape}")
+    warn_if_low_precision(leader0, name)
+    return check_leader(leader0, body, name)
 
 
 def check_leader(leader, body: Body, name: str = "leader"):

@@ -15,14 +15,13 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from ._body import EARTH, Body, check_body
 from ._dynamics import leader_derivative, leader_terms
 from ._elements import leader_mean_motion
-from ._frames import check_leader
+from ._frames import check_leader0
 from ._propagate import _adjoint, check_times, leader_error_scale, step_controller
 from ._validate import (
     check_dt0,
     check_max_steps,
     check_rtol,
     floor_tolerances,
-    warn_if_low_precision,
 )
 
 
@@ -212,11 +211,7 @@ def linear_stm(
     rtol, max_steps, dt0 = check_rtol(rtol), check_max_steps(max_steps), check_dt0(dt0)
     adjoint = _adjoint(adjoint)
     body = check_body(body)
-    leader0 = jnp.asarray(leader0)
-    if leader0.shape != (6,):
-        raise ValueError(f"leader0 must have shape (6,), got shape {leader0.shape}")
-    warn_if_low_precision(leader0, "leader0")
-    leader0 = check_leader(leader0, body, "leader0")
+    leader0 = check_leader0(leader0, body)
     ts = check_times(ts)
     dtype = jnp.result_type(leader0, ts)
     rtol, _ = floor_tolerances(dtype, rtol, 0.0)
