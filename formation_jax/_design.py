@@ -54,7 +54,7 @@ from ._drift import (
 )
 from ._geometry import RelativeOrbit, pco
 from ._initial_conditions import initial_conditions
-from ._propagate import _in_graph_checks_off, propagate
+from ._propagate import propagate
 
 _METHODS = ("mean", "ss", "hcw")
 _DRIFT_SCALE = 1e-6  # km per orbit: the objective counts drift in mm/orbit
@@ -307,11 +307,7 @@ def design_bounded(
     kernel_args = (leader0, rel_guess2, ts, vel_scale, projectors, bases, body, disturbance)
 
     def evaluate(p):
-        # Every input was checked on the host: the kernel is traced without in-graph
-        # callbacks so that it is kept by the persistent compilation cache (a failed
-        # solve then gives NaN, which the backtracking below rejects).
-        with _in_graph_checks_off(True):
-            drift_now, jac = _drift_and_jacobian(p, *kernel_args, float(rtol))
+        drift_now, jac = _drift_and_jacobian(p, *kernel_args, float(rtol))
         r = drift_now.along_track / _DRIFT_SCALE
         return drift_now, 0.5 * jnp.sum(r**2), r[:, None] * jac.T / _DRIFT_SCALE
 

@@ -543,18 +543,27 @@ def _in_graph_checks_off(active: bool):
     the solver's `result` there, so the in-graph copies are traced in equinox's "nan"
     mode, which has no callback: the compiled solve is then cached across processes
     (`fj.enable_compilation_cache`). This sets equinox's module-level default for the
-    duration of the trace only; where that private name is absent (another equinox
-    version) nothing changes and the solve is merely not cacheable.
+    duration of the trace only; where those private names are absent (another equinox
+    version) nothing changes and the solve is merely not cacheable. Only the entry
+    point's own eager call is traced this way: kernels that call `propagate` with
+    traced inputs (the design loop, `stm`, `monte_carlo`) keep the checks, since a
+    nested trace made here would be reused by a user's jit of the same shapes.
     """
     errors = sys.modules.get("equinox._errors")
-    if not active or getattr(errors, "EQX_ON_ERROR", None) != "raise":
+    names = ("EQX_ON_ERROR", "branched_error_if_impl_jit", "branched_error_if_impl")
+    if not active or not all(hasattr(errors, n) for n in names) or errors.EQX_ON_ERROR != "raise":
         yield
         return
-    errors.EQX_ON_ERROR = "nan"
+    jitted = errors.branched_error_if_impl_jit
+    # equinox caches its jitted check per message and shapes: a check traced here in
+    # "nan" mode would be reused later, in the default mode, by a user's jit (e.g. a
+    # traced leader0 with a perigee inside the Earth would then give NaN instead of an
+    # error). The un-jitted implementation is traced inline and cached nowhere.
+    errors.EQX_ON_ERROR, errors.branched_error_if_impl_jit = "nan", errors.branched_error_if_impl
     try:
         yield
     finally:
-        errors.EQX_ON_ERROR = "raise"
+        errors.EQX_ON_ERROR, errors.branched_error_if_impl_jit = "raise", jitted
 
 
 def _check_separation_for_zero_atol(rel):

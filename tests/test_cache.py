@@ -47,3 +47,28 @@ def test_second_process_compiles_nothing(tmp_path):
     assert first["misses"] > 0  # the listener does see compilations
     assert second["misses"] == 0, second
     assert second["hits"] == second["programs"], (first, second)
+
+
+def test_checks_under_a_users_jit_still_raise_after_a_cacheable_eager_solve():
+    """The eager solve is traced with equinox's checks in "nan" mode; that must not leak
+    into later traces: under a user's jit the same shapes still raise with the message."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import pytest
+
+    import formation_jax as fj
+
+    leader0 = fj.leader_from_elements(7078.137, 0.001, 0.9, 0.5, 0.0, 0.0)
+    rel0 = fj.hcw_initial_conditions(leader0, fj.pco(1.0, 0.0))[None]
+    ts = jnp.linspace(0.0, 6000.0, 11)
+    fj.propagate(leader0, rel0, ts)  # eager: the cacheable trace
+    run = eqx.filter_jit(lambda l0, r0, t: fj.propagate(l0, r0, t).relative)
+    low = np.asarray(leader0).copy()
+    low[2] *= 0.9  # perigee inside the Earth
+    with pytest.raises(eqx.EquinoxRuntimeError, match="perigee radius must exceed"):
+        run(jnp.asarray(low), rel0, ts)
+    failing = eqx.filter_jit(lambda l0, r0, t: fj.propagate(l0, r0, t, max_steps=3).relative)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="maximum number of solver steps"):
+        jax.block_until_ready(failing(leader0, rel0, ts))
