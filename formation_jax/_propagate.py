@@ -56,10 +56,11 @@ class Trajectory(eqx.Module):
       body's surface, `inf` if it never did (see `below_surface`).
     - `leader_surface_time`: the same for the leader (scalar).
 
-    Surface crossings are found from the output times: the time is interpolated
-    linearly in altitude between the last output above the surface and the first below
-    it. A dip between two outputs is not seen, so use outputs fine enough to resolve the
-    passes that matter.
+    Surface crossings are found at the output times, the time interpolated linearly
+    in altitude between the last output above the surface and the first below it, and
+    (nonlinear model) at the end of every accepted solver step, where the time is that
+    step's end: a pass below the surface between two outputs is caught as long as a
+    step ends during it; one shorter than a solver step may still be missed.
     """
 
     ts: Float[Array, " T"]
@@ -157,6 +158,10 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
     controller: diffrax.PIDController
     rtol: float = 0.0
     atol: float = 1.0
+    # With a body radius (formation solves only), the state also records the end of
+    # the first accepted step at which each follower, and the leader, is at or below
+    # the surface: a crossing between two output times is then caught too.
+    body_radius: Array | float | None = None
 
     @property
     def norm(self):
@@ -166,7 +171,11 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         return eqx.tree_at(lambda s: s.controller, self, self.controller.wrap(direction))
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
-        return self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        t1, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
+        if self.body_radius is None:
+            return t1, state
+        never = jnp.full(y0.relative.shape[-1:], jnp.inf, dtype=jnp.result_type(t0))
+        return t1, (state, never, never[0] if never.size else jnp.asarray(jnp.inf))
 
     def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
                         controller_state):
@@ -174,16 +183,28 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         if hasattr(norm, "at_state"):
             norm = norm.at_state(y0, y1_candidate)
         controller = eqx.tree_at(lambda c: c.norm, self.controller, norm)
-        return controller.adapt_step_size(t0, t1, y0, y1_candidate, args, y_error,
-                                          error_order, controller_state)
+        if self.body_radius is None:
+            return controller.adapt_step_size(t0, t1, y0, y1_candidate, args, y_error,
+                                              error_order, controller_state)
+        inner, t_f, t_l = controller_state
+        keep, next_t0, next_t1, jump, inner, result = controller.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, inner
+        )
+        r_l, rel = y1_candidate.leader[0], y1_candidate.relative  # relative is (6, N)
+        r_f = jnp.sqrt((r_l + rel[0]) ** 2 + rel[1] ** 2 + rel[2] ** 2)
+        t_f = jnp.where(keep & (r_f <= self.body_radius) & jnp.isinf(t_f), t1, t_f)
+        t_l = jnp.where(keep & (r_l <= self.body_radius) & jnp.isinf(t_l), t1, t_l)
+        return keep, next_t0, next_t1, jump, (inner, t_f, t_l), result
 
 
-def step_controller(norm, ts, step_to_outputs, jump_ts=None):
+def step_controller(norm, ts, step_to_outputs, jump_ts=None, body_radius=None):
     """PID control on `norm` of the raw error (atol=1, rtol=0 hand it over unscaled; the
     norm applies each satellite's own scales, rebuilt per step where it can),
-    optionally ending steps on `ts` and on the discontinuities `jump_ts`."""
+    optionally ending steps on `ts` and on the discontinuities `jump_ts`; with
+    `body_radius`, surface crossings at step ends are recorded in the controller's
+    state."""
     controller = _CurrentStateScales(
-        diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm)
+        diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm), body_radius=body_radius
     )
     if step_to_outputs or jump_ts is not None:
         # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
@@ -242,7 +263,7 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         jumps = disturbance.jump_times()
         # Steps end on the jumps of piecewise-constant thrust.
         jumps = None if jumps is None else jumps.astype(ts.dtype)
-    controller = step_controller(norm, ts, step_to_outputs, jumps)
+    controller = step_controller(norm, ts, step_to_outputs, jumps, body.radius)
     # Followers are stored (6, N) inside the solve: each state component is then
     # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
@@ -253,7 +274,7 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         dt0=dt0,
         y0=FormationState(leader0, rel0.T),
         args=args,
-        saveat=diffrax.SaveAt(ts=ts),
+        saveat=diffrax.SaveAt(ts=ts, controller_state=True),
         stepsize_controller=controller,
         max_steps=max_steps,
         adjoint=adjoint,
@@ -261,7 +282,10 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         progress_meter=progress_meter,
     )
     relative = jnp.swapaxes(sol.ys.relative, -1, -2)
-    surface = surface_times(sol.ts, sol.ys.leader, relative, body.radius)
+    t_f, t_l = surface_times(sol.ts, sol.ys.leader, relative, body.radius)
+    state = sol.controller_state
+    _, t_f_step, t_l_step = getattr(state, "inner_state", state)
+    surface = jnp.minimum(t_f, t_f_step), jnp.minimum(t_l, t_l_step)
     return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result, surface
 
 
@@ -313,8 +337,8 @@ def _raise_if_below_surface(traj: "Trajectory", body: Body):
     if np.isfinite(t_l):
         raise eqx.EquinoxRuntimeError(
             f"propagate: the leader went below the body's surface{radius} at "
-            f"t = {t_l:.6g} s (from the output times). Pass throw=False to get the "
-            "trajectory, with Trajectory.surface_time and leader_surface_time."
+            f"t = {t_l:.6g} s (from the output times and solver steps). Pass throw=False "
+            "to get the trajectory, with Trajectory.surface_time and leader_surface_time."
         )
     hit = np.flatnonzero(np.isfinite(t_f))
     if hit.size:
@@ -322,8 +346,8 @@ def _raise_if_below_surface(traj: "Trajectory", body: Body):
         more = f" (and {hit.size - 5} more)" if hit.size > 5 else ""
         raise eqx.EquinoxRuntimeError(
             f"propagate: {which}{more} went below the body's surface{radius}; "
-            "times from the output times. Pass throw=False to get the trajectory, with "
-            "Trajectory.surface_time."
+            "times from the output times and solver steps. Pass throw=False to get the "
+            "trajectory, with Trajectory.surface_time."
         )
     return traj
 

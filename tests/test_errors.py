@@ -577,6 +577,14 @@ def test_follower_below_the_surface_during_the_run():
     # A formation that stays above: nothing flagged, throw=True returns normally.
     ok = fj.propagate(LEADER0, REL0, ts)
     assert not np.any(np.asarray(ok.below_surface))
+    # Only the start and one period as outputs: both are above the surface, the pass
+    # below is seen at the solver's step ends (the time is a step end, within one step).
+    sparse = np.array([0.0, PERIOD])
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"follower 1 at t = \d+.*s went below"):
+        fj.propagate(LEADER0, rel0, sparse)
+    coarse = fj.propagate(LEADER0, rel0, sparse, throw=False)
+    assert np.asarray(coarse.below_surface).tolist() == [False, True]
+    assert t_cross <= float(coarse.surface_time[1]) < t_cross + 0.1 * PERIOD
 
 
 def test_below_surface_under_jit_raises_at_run_time():
