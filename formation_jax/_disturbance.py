@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._body import EARTH
+
 EARTH_ROTATION_RATE = 7.292115e-5  # rad/s
-_EARTH_RADIUS = 6378.137  # km
-_EARTH_MU = 398600.4418  # km^3/s^2
 
 
 class DisturbanceFrame(NamedTuple):
@@ -231,7 +231,7 @@ class Drag(AbstractDisturbance):
     ballistic: ArrayLike
     density: Callable = eqx.field(default_factory=PiecewiseExponentialDensity)
     rotation_rate: ArrayLike = EARTH_ROTATION_RATE
-    radius: ArrayLike = _EARTH_RADIUS
+    radius: ArrayLike = EARTH.radius
 
     def __check_init__(self):
         _check(lambda x: ~(x >= 0), "ballistic", "(B = C_D A / m, m^2/kg) must be >= 0",
@@ -274,8 +274,8 @@ class ZonalHarmonics(AbstractDisturbance):
     j4: ArrayLike = EGM2008_ZONALS[1]
     j5: ArrayLike = EGM2008_ZONALS[2]
     j6: ArrayLike = EGM2008_ZONALS[3]
-    mu: ArrayLike = _EARTH_MU
-    radius: ArrayLike = _EARTH_RADIUS
+    mu: ArrayLike = EARTH.mu
+    radius: ArrayLike = EARTH.radius
 
     def __check_init__(self):
         for name in ("j3", "j4", "j5", "j6"):

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._frames import _orbit_angles, _traced, check_not_rectilinear, lvlh_to_eci_matrix
+from ._frames import _orbit_angles, _traced, check_eci_state, lvlh_to_eci_matrix
 from ._validate import check_last_axis, require, require_finite
 
 
@@ -92,15 +92,9 @@ def eci_to_elements(
     Raises `ValueError` for a rectilinear state (v = 0 or parallel to r), which has no
     orbit plane.
     """
-    r, v = jnp.asarray(r), jnp.asarray(v)
-    check_last_axis(r, 3, "r")
-    check_last_axis(v, 3, "v")
-    r = require_finite(r, "r")
-    v = require_finite(v, "v")
+    r, v = check_eci_state(r, v)
     mu = body.mu
     rn = jnp.linalg.norm(r, axis=-1)
-    r = require(r, rn <= 0, "position norm |r| must be > 0 km", shown=rn)
-    v = check_not_rectilinear(r, v, "v")
     raan, inc, u, h = _orbit_angles(r, v)
     rv = jnp.sum(r * v, -1)
     e_cos = h**2 / (mu * rn) - 1

@@ -70,17 +70,24 @@ def leader_from_eci(
     parallel to r).
     """
     del body
-    r, v = jnp.asarray(r), jnp.asarray(v)
-    check_last_axis(r, 3, "r")
-    check_last_axis(v, 3, "v")
-    r = require_finite(r, "r")
-    v = require_finite(v, "v")
+    r, v = check_eci_state(r, v)
     rn = jnp.linalg.norm(r, axis=-1)
-    r = require(r, rn <= 0, "position norm |r| must be > 0 km", shown=rn)
-    v = check_not_rectilinear(r, v, "v")
     raan, inc, theta, h = _orbit_angles(r, v)
     vx = jnp.sum(r * v, -1) / rn
     return jnp.stack([rn, vx, h, raan, inc, theta], axis=-1)
+
+
+def check_eci_state(r, v, r_name: str = "r", v_name: str = "v"):
+    """An ECI position and velocity `(..., 3)` each, named as the caller's arguments:
+    finite, |r| > 0, and not rectilinear. Returns them as arrays."""
+    r, v = jnp.asarray(r), jnp.asarray(v)
+    check_last_axis(r, 3, r_name)
+    check_last_axis(v, 3, v_name)
+    r = require_finite(r, r_name)
+    v = require_finite(v, v_name)
+    rn = array_namespace(r).linalg.norm(host_values(r), axis=-1)
+    r = require(r, rn <= 0, f"{r_name}: position norm |{r_name}| must be > 0 km", shown=rn)
+    return r, check_not_rectilinear(r, v, v_name)
 
 
 def check_not_rectilinear(r, v, name: str = "v"):

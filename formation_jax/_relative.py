@@ -9,8 +9,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._frames import check_not_rectilinear, eci_from_leader, leader_from_eci, lvlh_to_eci_matrix
-from ._validate import check_last_axis, require, require_finite
+from ._frames import check_eci_state, eci_from_leader, leader_from_eci, lvlh_to_eci_matrix
+from ._validate import check_last_axis, require_finite
 
 
 def lvlh_angular_velocity(
@@ -79,15 +79,8 @@ def relative_from_eci(
     check_last_axis(v_f, 3, "v_follower")
     r_f = require_finite(r_f, "r_follower")
     v_f = require_finite(v_f, "v_follower")
-    r_l, v_l = jnp.asarray(r_leader), jnp.asarray(v_leader)
-    check_last_axis(r_l, 3, "r_leader")
-    check_last_axis(v_l, 3, "v_leader")
     # Checked here so that the messages name these arguments, not leader_from_eci's.
-    r_l = require_finite(r_l, "r_leader")
-    v_l = require_finite(v_l, "v_leader")
-    rn = jnp.linalg.norm(r_l, axis=-1)
-    r_l = require(r_l, rn <= 0, "r_leader: position norm must be > 0 km", shown=rn)
-    v_l = check_not_rectilinear(r_l, v_l, "v_leader")
+    r_l, v_l = check_eci_state(r_leader, v_leader, "r_leader", "v_leader")
     leader = leader_from_eci(r_l, v_l, body)
     c = lvlh_to_eci_matrix(leader[..., 3], leader[..., 4], leader[..., 5])
     w_x, w_z = lvlh_angular_velocity(leader, body, t=t, disturbance=disturbance)

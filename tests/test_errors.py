@@ -472,7 +472,7 @@ def test_relative_from_eci_names_its_arguments():
     nan_r[0] = np.nan
     _raises(r"^r_leader must be finite, got nan at index \(0,\)", fj.relative_from_eci,
             nan_r, v, r, v)
-    _raises(r"^r_leader: position norm must be > 0 km, got 0", fj.relative_from_eci,
+    _raises(r"^r_leader: position norm \|r_leader\| must be > 0 km, got 0", fj.relative_from_eci,
             np.zeros(3), v, r, v)
     _raises(r"^v_leader: the orbit is rectilinear", fj.relative_from_eci, r, 0 * v, r, v)
     _raises(r"^v_leader must be finite", fj.relative_from_eci, r, v * np.nan, r, v)
