@@ -7,87 +7,22 @@ one exits with status 2 and one line naming the flag, never a traceback.
 """
 
 import argparse
-import importlib.util
-import math
-import os
 import sys
 import time
+
+from ._cli_args import integer, plot_path, real
+from ._cli_design import add_design_parser
 
 # Largest demo run: 40 outputs per orbit, so 1000 orbits is 40,001 output times and a
 # few minutes of solving; anything longer belongs in a script calling propagate.
 MAX_DEMO_ORBITS = 1000
 MAX_FOLLOWERS = 100
-_PLOT_FORMATS = {"png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff",
-                 "webp", "pgf"}
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         # One line (argparse would add the whole usage), with argparse's status 2.
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def real(lo=-math.inf, hi=math.inf, *, lo_open=False, unit=""):
-    """An argparse type: a finite number in [lo, hi] (or (lo, hi] with `lo_open`)."""
-    unit = f" {unit}" if unit else ""
-
-    def parse(text):
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        too_low = value <= lo if lo_open else value < lo
-        if not math.isfinite(value) or too_low or value > hi:
-            left = "(" if lo_open else "["
-            raise argparse.ArgumentTypeError(
-                f"must be a finite number in {left}{lo:g}, {hi:g}]{unit}, got {text}"
-            )
-        return value
-
-    parse.__name__ = "number"
-    return parse
-
-
-def integer(lo, hi):
-    """An argparse type: an integer in [lo, hi]."""
-
-    def parse(text):
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be an integer in [{lo}, {hi}], got {text}")
-        return value
-
-    parse.__name__ = "integer"
-    return parse
-
-
-def plot_path(text):
-    """An argparse type: a figure file that can be written, checked before any work
-    (matplotlib installed, a known format, the folder exists and is writable)."""
-    if text.lower() == "none":  # accepted for the old `design --plot none`
-        return None
-    try:
-        found = importlib.util.find_spec("matplotlib") is not None
-    except (ImportError, ValueError):  # a broken or blocked install
-        found = False
-    if not found:
-        raise argparse.ArgumentTypeError("needs matplotlib: pip install 'formation-jax[plot]'")
-    suffix = os.path.splitext(text)[1].lower().lstrip(".")
-    if suffix not in _PLOT_FORMATS:
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: the file name must end in a figure format such as .png, .pdf or .svg"
-        )
-    folder = os.path.dirname(os.path.abspath(text))
-    if not os.path.isdir(folder):
-        raise argparse.ArgumentTypeError(f"{text!r}: folder {folder} does not exist")
-    if os.path.isdir(text) or not os.access(folder, os.W_OK) or (
-        os.path.exists(text) and not os.access(text, os.W_OK)
-    ):
-        raise argparse.ArgumentTypeError(f"{text!r} cannot be written")
-    return text
 
 
 def setup_jax(args):
@@ -149,7 +84,6 @@ def _print_table(title, rows, leader_drift):
 
 
 def demo(args) -> int:
-    setup_jax(args)
     if args.drag:
         from ._cli_drag import drag_demo
 
@@ -292,8 +226,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--drag", action="store_true",
                    help="differential drag at 400 km instead (followers with other B)")
     p.set_defaults(func=demo)
-    from ._cli_design import add_design_parser
-
     add_design_parser(sub)
     return parser
 
@@ -308,6 +240,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.compilation_cache = fresh_process
     try:
+        # Every command computes; set up here, so no command module imports this one.
+        setup_jax(args)
         return args.func(args)
     except ValueError as err:
         # The library rejected a combination the flags allow one by one (its message

@@ -2,7 +2,7 @@
 
 import time
 
-from ._cli import integer, plot_path, real
+from ._cli_args import integer, plot_path, real
 
 # The design is an optimization over the whole horizon: these bound it to minutes.
 MAX_DESIGN_FOLLOWERS = 24
@@ -69,10 +69,7 @@ def _fmt_state(rel):
 
 
 def run_design(args) -> int:
-    """Run the `design` subcommand; returns the exit status."""
-    from ._cli import setup_jax
-
-    setup_jax(args)
+    """Run the `design` subcommand (after `setup_jax`); returns the exit status."""
     import jax.numpy as jnp
     import numpy as np
 

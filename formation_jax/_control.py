@@ -21,8 +21,8 @@ from ._dynamics import leader_derivative
 from ._elements import leader_mean_motion
 from ._frames import check_leader0
 from ._linear import system_matrix
-from ._propagate import check_times, leader_error_scale
-from ._validate import check_rtol
+from ._solver import leader_error_scale
+from ._validate import check_rtol, check_times
 
 
 def control_matrix(dtype=float) -> Float[Array, "6 3"]:

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
-from ._propagate import DEFAULT_ATOL, DEFAULT_MAX_STEPS, DEFAULT_RTOL
 from ._sensitivity import StateTransition, StateTransitionTensors, state_transition_tensors, stm
+from ._solver import UNSET, SolverOptions, solver_options
 from ._validate import check_covariance
 
 
@@ -134,11 +134,12 @@ def predict_covariance(
     rel_cov: Float[ArrayLike, "*N 6 6"] | None = None,
     order: int = 1,
     body: Body = EARTH,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    dt0: float | None = None,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    dt0: float | None = UNSET,
 ) -> CovariancePrediction:
     """Mean and covariance of each follower's relative state under Gaussian initial
     dispersions, to first (`order=1`, P = Phi P0 Phi^T) or second order (`order=2`,
@@ -147,14 +148,21 @@ def predict_covariance(
     Arguments as `stm` and `linear_covariance`. The second order costs about
     (m + 1)^2 tangent propagations (m = 6 for one of the covariances, 12 for both);
     the first order 1 + m.
+
+    **Solver options:** `options`, a `SolverOptions` (default `SolverOptions()`); each
+    of the keywords `rtol`, `atol`, `solver`, `max_steps`, `dt0` that is given replaces
+    that field of `options`. The solves run in forward mode whatever
+    `options.adjoint` says.
     """
     if leader_cov is None and rel_cov is None:
         raise ValueError("give leader_cov and/or rel_cov")
+    options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
+                             max_steps=max_steps, dt0=dt0)
     # Values first, so that a bad covariance costs no solve.
     for cov, name in ((leader_cov, "leader_cov"), (rel_cov, "rel_cov")):
         if cov is not None:
             check_covariance(jnp.asarray(cov), name)
-    opts = dict(body=body, rtol=rtol, atol=atol, solver=solver, max_steps=max_steps, dt0=dt0)
+    opts = dict(body=body, options=options)
     if order == 1:
         tr = stm(leader0, rel0, ts, wrt_leader=leader_cov is not None, **opts)
         cov = linear_covariance(tr, leader_cov=leader_cov, rel_cov=rel_cov)

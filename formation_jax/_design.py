@@ -32,6 +32,7 @@ import time
 import warnings
 from typing import NamedTuple
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -55,6 +56,7 @@ from ._drift import (
 from ._geometry import RelativeOrbit, pco
 from ._initial_conditions import initial_conditions
 from ._propagate import propagate
+from ._solver import UNSET, SolverOptions, solver_options
 
 _METHODS = ("mean", "ss", "hcw")
 _DRIFT_SCALE = 1e-6  # km per orbit: the objective counts drift in mm/orbit
@@ -140,7 +142,7 @@ def geometry_error(fitted, geometry: RelativeOrbit, shear: ArrayLike = 0.0) -> G
 
 @eqx.filter_jit
 def _drift_and_jacobian(
-    p, leader0, rel_guess, ts, vel_scale, projectors, bases, body, disturbance, rtol
+    p, leader0, rel_guess, ts, vel_scale, projectors, bases, body, disturbance, options
 ):
     """`Drift` of the followers for velocity corrections `p` (N, 3), and the
     derivatives (3, N) of their along-track drifts with respect to each follower's own
@@ -153,10 +155,7 @@ def _drift_and_jacobian(
 
     def relative(q):
         rel0 = rel_guess.at[:, 3:].add(vel_scale * q)
-        traj = propagate(
-            leader0, rel0, ts, body=body, rtol=rtol, step_to_outputs=False, adjoint="forward",
-            disturbance=disturbance,
-        )
+        traj = propagate(leader0, rel0, ts, body=body, options=options, disturbance=disturbance)
         return traj.relative
 
     tangents = jnp.broadcast_to(jnp.eye(3)[:, None, :], (3,) + p.shape).astype(p.dtype)
@@ -228,6 +227,9 @@ def _grid(n_orbits, per_orbit, period, dtype):
     return jnp.linspace(0.0, n * period / per_orbit, n + 1, dtype=dtype)
 
 
+_LOOP_OPTIONS = SolverOptions(rtol=1e-9)
+
+
 def design_bounded(
     leader0: Float[ArrayLike, "6"],
     geometry: RelativeOrbit,
@@ -236,7 +238,12 @@ def design_bounded(
     body: Body = EARTH,
     guess: str = "mean",
     samples_per_orbit: int = 30,
-    rtol: float = 1e-9,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    dt0: float | None = UNSET,
     max_iterations: int = 20,
     tolerance: float = 1e-8,
     check_factor: float = 10,
@@ -258,9 +265,13 @@ def design_bounded(
     - `body`: central body.
     - `guess`: analytical starting point, `"mean"` (J2-invariant mean elements,
       default), `"ss"` (Schweighart-Sedwick) or `"hcw"`.
-    - `samples_per_orbit`, `rtol`: output grid and solver tolerance of the propagations
-      in the loop (more samples are taken where the leader's eccentricity needs more
-      in-plane harmonics).
+    - `samples_per_orbit`: output grid of the propagations in the loop (more samples are
+      taken where the leader's eccentricity needs more in-plane harmonics).
+    - `options`, `rtol`, `atol`, `solver`, `max_steps`, `dt0`: the solver options of
+      the propagations in the loop, a `SolverOptions`; default
+      `SolverOptions(rtol=1e-9)`. Each of these keywords that is given replaces that
+      field of `options`. The loop always runs in forward mode and interpolates between
+      steps (`adjoint="forward"`, `step_to_outputs=False`), whatever `options` says.
     - `max_iterations`: L-BFGS iterations at most; `tolerance`: stop when every
       follower's |along-track drift| is below this, km per orbit (1e-8 = 0.01 mm/orbit).
     - `check_factor`: the design and the guess are then propagated over this many times
@@ -280,6 +291,13 @@ def design_bounded(
     inclination difference causes and no initial condition removes.
     """
     start = time.perf_counter()
+    if options is None:
+        # The loop's own default, looser than propagate's; the check below runs at
+        # propagate's defaults.
+        options = _LOOP_OPTIONS
+    options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
+                             max_steps=max_steps, dt0=dt0)
+    options = options.replace(adjoint="forward", step_to_outputs=False, progress_meter=None)
     if guess not in _METHODS:
         raise ValueError(f"guess must be one of {_METHODS}, got {guess!r}")
     _check_design_args(n_orbits, samples_per_orbit, max_iterations, check_factor)
@@ -307,7 +325,7 @@ def design_bounded(
     kernel_args = (leader0, rel_guess2, ts, vel_scale, projectors, bases, body, disturbance)
 
     def evaluate(p):
-        drift_now, jac = _drift_and_jacobian(p, *kernel_args, float(rtol))
+        drift_now, jac = _drift_and_jacobian(p, *kernel_args, options)
         r = drift_now.along_track / _DRIFT_SCALE
         return drift_now, 0.5 * jnp.sum(r**2), r[:, None] * jac.T / _DRIFT_SCALE
 
@@ -382,7 +400,7 @@ def bounded_pco(
     *,
     n_orbits: float = 15,
     body: Body = EARTH,
-    **options,
+    **design_kwargs,
 ) -> DesignResult:
     """Bounded projected circular orbit of radius `radius_km` and phase `phase_rad` in
     the nonlinear J2 model: `design_bounded(leader0, pco(radius_km, phase_rad), ...)`.
@@ -391,5 +409,5 @@ def bounded_pco(
     arguments go to `design_bounded`.
     """
     return design_bounded(
-        leader0, pco(radius_km, phase_rad), n_orbits=n_orbits, body=body, **options
+        leader0, pco(radius_km, phase_rad), n_orbits=n_orbits, body=body, **design_kwargs
     )

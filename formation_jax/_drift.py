@@ -54,6 +54,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._elements import leader_elements
+from ._mean_elements import j2_secular_rates, osculating_to_mean, true_to_mean_anomaly
 from ._validate import check_last_axis, require_finite
 
 _U_HARMONICS = 3
@@ -153,9 +155,6 @@ def drift_phases(
 
 @eqx.filter_jit
 def _phases(ts, leader0, body):
-    from ._elements import leader_elements
-    from ._mean_elements import j2_secular_rates, osculating_to_mean, true_to_mean_anomaly
-
     a, e, inc, raan, argp, nu = leader_elements(leader0, body)
     am, em, im, raan_m, argp_m, m_m = osculating_to_mean(
         (a, e, inc, raan, argp, true_to_mean_anomaly(nu, e)), body

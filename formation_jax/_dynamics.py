@@ -6,11 +6,14 @@ so callers may compose jit, vmap and the autodiff transforms freely.
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import Body
+from ._disturbance import DisturbanceFrame
+from ._frames import lvlh_to_eci_matrix
 
 
 class LeaderTerms(NamedTuple):
@@ -185,9 +188,6 @@ class _LeaderKinematics(NamedTuple):
 
 
 def _leader_kinematics(t, leader, body: Body, model) -> _LeaderKinematics:
-    from ._disturbance import DisturbanceFrame  # _disturbance does not import this module
-    from ._frames import lvlh_to_eci_matrix
-
     r, vx, h, _, inc, theta = leader
     k = body.k_j2
     si, ci = jnp.sin(inc), jnp.cos(inc)
@@ -258,8 +258,6 @@ def disturbed_follower_derivative(t, rel, terms: LeaderTerms, kin: _LeaderKinema
                                   body: Body, model) -> Float[Array, "6"]:
     """d/dt of ONE follower's LVLH state with the follower's disturbance `model` (None:
     none) and the leader's (in `kin`)."""
-    from ._disturbance import DisturbanceFrame
-
     if model is None:
         return follower_derivative(rel, terms, body, -kin.a_lvlh)
     else:
@@ -280,8 +278,6 @@ def disturbed_formation_field(t, y: FormationState, args, *, follower_axis: int 
     leader's quantities (and the jvp for a_x) are computed once per evaluation; the
     followers, with their own model parameters when `per_follower`, are vmapped.
     """
-    import equinox as eqx
-
     body, dist = args
     terms, kin = disturbed_leader_terms(t, y.leader, body, dist.leader)
     axes = dist.follower_axes()

@@ -9,7 +9,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
 from ._elements import leader_elements
-from ._propagate import Trajectory, check_times, propagate
+from ._propagate import Trajectory, propagate
 from ._reference_models import (
     hcw_stm,
     kepler_reference,
@@ -17,6 +17,7 @@ from ._reference_models import (
     yamanaka_ankersen_stm,
 )
 from ._relative import lvlh_angular_velocity
+from ._validate import check_times
 
 MODELS = ("linear", "hcw", "ss", "ya")
 """Model names understood by `fidelity_study`: the library's linearized J2 model, and

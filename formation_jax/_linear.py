@@ -16,13 +16,15 @@ from ._body import EARTH, Body, check_body
 from ._dynamics import leader_derivative, leader_terms
 from ._elements import leader_mean_motion
 from ._frames import check_leader0
-from ._propagate import _adjoint, check_times, leader_error_scale, step_controller
-from ._validate import (
-    check_dt0,
-    check_max_steps,
-    check_rtol,
-    floor_tolerances,
+from ._solver import (
+    UNSET,
+    SolverOptions,
+    leader_error_scale,
+    reject_accuracy,
+    solver_options,
+    step_controller,
 )
+from ._validate import check_times, floor_tolerances
 
 
 def system_matrix(leader: Float[ArrayLike, "6"], body: Body = EARTH) -> Float[Array, "6 6"]:
@@ -183,14 +185,15 @@ def linear_stm(
     ts: Float[ArrayLike, " T"],
     *,
     body: Body = EARTH,
-    rtol: float = 1e-11,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = 1_000_000,
-    adjoint="reverse",
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    adjoint=UNSET,
     throw: bool = True,
-    progress_meter: diffrax.AbstractProgressMeter | None = None,
-    dt0: float | None = None,
-    step_to_outputs: bool = True,
+    progress_meter: diffrax.AbstractProgressMeter | None = UNSET,
+    dt0: float | None = UNSET,
+    step_to_outputs: bool = UNSET,
 ) -> LinearSTM:
     """State-transition matrix Phi(t, ts[0]) of the linear J2 model, integrated once
     along the leader (leader state and Phi solved together).
@@ -200,6 +203,10 @@ def linear_stm(
     - `leader0`: leader state (r, vx, h, raan, inc, theta) at `ts[0]`, `(6,)`.
     - `ts`: output times, s, strictly increasing, `(T,)`.
     - `body`: central body; differentiable.
+    - `options`: a `SolverOptions` holding the solver options (`rtol`, `solver`,
+      `max_steps`, `adjoint`, `progress_meter`, `dt0`, `step_to_outputs`; its `atol` is
+      not used, see `propagate(model="linear")`); default `SolverOptions()`. Each of
+      these keywords that is given replaces that field of `options`.
     - `rtol`: per-step accuracy of the leader (relative to r, v, h and 1 rad) and of
       Phi applied to any follower, relative to that follower's separation (see the
       error norm: velocities count in units of the mean motion times the separation).
@@ -208,17 +215,21 @@ def linear_stm(
 
     **Returns:** a `LinearSTM` with `stm` of shape `(T, 6, 6)`.
     """
-    rtol, max_steps, dt0 = check_rtol(rtol), check_max_steps(max_steps), check_dt0(dt0)
-    adjoint = _adjoint(adjoint)
+    options = solver_options(
+        options, rtol=rtol, solver=solver, max_steps=max_steps, adjoint=adjoint,
+        progress_meter=progress_meter, dt0=dt0, step_to_outputs=step_to_outputs,
+    )
+    reject_accuracy(options, "linear_stm")
+    rtol, max_steps, dt0 = options.rtol, options.max_steps, options.dt0
+    adjoint, progress_meter = options.diffrax_adjoint(), options.progress_meter
     body = check_body(body)
     leader0 = check_leader0(leader0, body)
     ts = check_times(ts)
     dtype = jnp.result_type(leader0, ts)
     rtol, _ = floor_tolerances(dtype, rtol, 0.0)
     leader0, ts = leader0.astype(dtype), ts.astype(dtype)
-    solver = diffrax.Dopri8() if solver is None else solver
     ts_out, leader, stm, num_steps, result = _solve_stm(
-        leader0, ts, body, rtol, solver, max_steps, adjoint, throw,
-        progress_meter or diffrax.NoProgressMeter(), dt0, bool(step_to_outputs),
+        leader0, ts, body, rtol, options.diffrax_solver(), max_steps, adjoint, throw,
+        progress_meter or diffrax.NoProgressMeter(), dt0, options.step_to_outputs,
     )
     return LinearSTM(ts_out, leader, stm, num_steps, result)

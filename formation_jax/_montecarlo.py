@@ -20,17 +20,12 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body, check_body
+from ._disturbance import check_disturbance
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
-from ._propagate import (
-    DEFAULT_ATOL,
-    DEFAULT_MAX_STEPS,
-    DEFAULT_RTOL,
-    check_relative,
-    check_times,
-    propagate,
-)
-from ._validate import check_atol, check_dt0, check_max_steps, check_rtol
+from ._propagate import check_relative, propagate
+from ._solver import UNSET, SolverOptions, solver_options
+from ._validate import check_times
 
 # Failure codes are bit flags: one sample may fail for several reasons.
 FAIL_INPUT = 1
@@ -452,11 +447,12 @@ def monte_carlo(
     histogram_bins: int = 4096,
     devices=None,
     progress: bool = True,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    dt0: float | None = None,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    dt0: float | None = UNSET,
     disturbance=None,
 ) -> MonteCarloResult:
     """Monte Carlo dispersion analysis of a formation.
@@ -484,6 +480,12 @@ def monte_carlo(
     - solver options and `disturbance` as `propagate` (the same disturbance for every
       sample).
 
+    **Solver options:** `options`, a `SolverOptions` (default `SolverOptions()`); each
+    of the keywords `rtol`, `atol`, `solver`, `max_steps`, `dt0` that is given replaces
+    that field of `options`. The samples are solved in forward mode and without a
+    progress meter whatever `options.adjoint` and `options.progress_meter` say (the
+    `progress` bar counts chunks).
+
     **Failures.** A sample whose initial state is invalid (non-finite, not an elliptic
     orbit above the surface, or a follower inside the body), whose solve fails (e.g.
     `max_steps`), whose states turn non-finite, or which puts a satellite below the
@@ -502,8 +504,8 @@ def monte_carlo(
 
     **Returns:** a `MonteCarloResult`.
     """
-    rtol, atol = check_rtol(rtol), check_atol(atol)
-    max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
+    options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
+                             max_steps=max_steps, dt0=dt0)
     body = check_body(body)
     leader0 = jnp.asarray(leader0)
     if leader0.shape != (6,):
@@ -535,11 +537,9 @@ def monte_carlo(
     dtype = jnp.result_type(leader0, rel0, ts, float)
     leader0, rel0, ts = (x.astype(dtype) for x in (leader0, rel0, ts))
     body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
-    options = dict(rtol=float(rtol), atol=float(atol), solver=solver, max_steps=max_steps,
-                   dt0=dt0)
+    # The samples are vmapped: no per-sample progress meter.
+    options = dict(options=options.replace(progress_meter=None))
     if disturbance is not None:
-        from ._disturbance import check_disturbance
-
         span = (float(ts[0]), float(ts[-1]))
         options["disturbance"] = check_disturbance(disturbance, rel0.shape[0], span)
     mesh = _mesh(devices)

@@ -17,27 +17,36 @@ from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
 from ._elements import leader_mean_motion
 from ._frames import check_leader
+from ._linear import _apply_stm, _solve_stm
 from ._relative import eci_from_relative
-from ._validate import (
+
+# Re-exported: benchmarks and older code read these from here.
+from ._solver import (  # noqa: F401
+    _FOLLOWER_GROWTH,
+    DEFAULT_ATOL,
+    DEFAULT_MAX_STEPS,
+    DEFAULT_RTOL,
+    UNSET,
+    SolverOptions,
+    _adjoint,
+    _CurrentStateScales,
+    _FormationNorm,
+    _position_scale,
+    leader_error_scale,
+    reject_accuracy,
+    solver_options,
+    step_controller,
+)
+from ._validate import (  # noqa: F401
     array_namespace,
-    check_atol,
-    check_dt0,
     check_last_axis,
-    check_max_steps,
-    check_rtol,
+    check_times,
     floor_tolerances,
     host_values,
     require,
     require_finite,
     warn_if_low_precision,
 )
-
-# Defaults chosen by tests/test_accuracy.py and docs in README ("Accuracy and cost"):
-# relative positions within 1 mm of an ECI truth over 20 orbits, separations to 50 km,
-# LEO and e = 0.74.
-DEFAULT_RTOL = 1e-11
-DEFAULT_ATOL = 1e-12  # km: a 1 nm floor on each follower's position error per step
-DEFAULT_MAX_STEPS = 1_000_000
 
 
 class Trajectory(eqx.Module):
@@ -94,156 +103,6 @@ class Trajectory(eqx.Module):
                                      disturbance=disturbance)
         return eci_from_relative(self.leader[:, None, :], self.relative, body,
                                  t=self.ts[:, None], disturbance=disturbance)
-
-
-class _FormationNorm(eqx.Module):
-    """Error norm for the step-size controller, in each satellite's own units.
-
-    The leader's error is measured relative to its orbit (r, v, h, and radians); each
-    follower's relative to its own separation, positions in km and velocities in km
-    times the mean motion. The step is sized for the worst satellite, so a close
-    follower is never controlled by the leader's tolerance. `at_state` rebuilds the
-    scales from the current states of a step (see _FOLLOWER_GROWTH).
-    """
-
-    leader_scale: Array
-    position_scale: Array  # (N,), km
-    rtol: float
-    atol: float
-    mean_motion: Array
-    initial_separation: Array
-
-    def at_state(self, y0: FormationState, y1: FormationState) -> "_FormationNorm":
-        # One square root per follower: the larger squared separation of the step's ends.
-        # Scales only choose step sizes, so no derivative flows through them.
-        y0, y1 = jax.lax.stop_gradient((y0, y1))
-        sep2 = jnp.maximum(jnp.sum(y0.relative[:3] ** 2, axis=0),
-                           jnp.sum(y1.relative[:3] ** 2, axis=0))
-        sep = jnp.maximum(self.initial_separation, jnp.sqrt(sep2) / _FOLLOWER_GROWTH)
-        return eqx.tree_at(
-            lambda s: s.position_scale, self, _position_scale(sep, self.rtol, self.atol)
-        )
-
-    def __call__(self, err: FormationState):
-        leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
-        # Followers are (6, N) inside the solve.
-        inv = 1 / self.position_scale
-        inv_v = inv / self.mean_motion
-        pos2 = jnp.sum(err.relative[:3] ** 2, axis=0) * inv**2
-        vel2 = jnp.sum(err.relative[3:] ** 2, axis=0) * inv_v**2
-        followers = jnp.sqrt((pos2 + vel2) / 6)
-        return jnp.maximum(leader, jnp.max(followers, initial=0.0))
-
-
-def leader_error_scale(leader0, rtol):
-    """Per-component error scale of the leader state: rtol times (r, speed, h, 1 rad)."""
-    r, h = leader0[0], leader0[2]
-    one = jnp.ones_like(r)
-    return rtol * jnp.stack([r, h / r, h, one, one, one])
-
-
-class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
-    """PID control whose error scales are rebuilt from the states of each step, through
-    `norm.at_state(y0, y1)` where the norm has it (else the norm is used as built).
-
-    With the followers' scales fixed at t0, an orbit at e = 0.999 started at perigee
-    measures a follower's apogee errors against its perigee separation, ~2000x smaller:
-    the solve ground through 1e6 steps (from apogee, likewise through perigee). The
-    leader's scale stays fixed at t0: measured, it is not what costs the steps (with the
-    followers loosened, e = 0.999 takes 510 steps from perigee and 399 from apogee), and
-    rebuilding it per step made the finite-difference sensitivity checks noisier. The
-    initial step selection uses the scales of the initial state.
-    """
-
-    controller: diffrax.PIDController
-    rtol: float = 0.0
-    atol: float = 1.0
-    # With a body radius (formation solves only), the state also records the end of
-    # the first accepted step at which each follower, and the leader, is at or below
-    # the surface: a crossing between two output times is then caught too.
-    body_radius: Array | float | None = None
-
-    @property
-    def norm(self):
-        return self.controller.norm
-
-    def wrap(self, direction):
-        return eqx.tree_at(lambda s: s.controller, self, self.controller.wrap(direction))
-
-    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
-        t1, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
-        if self.body_radius is None:
-            return t1, state
-        never = jnp.full(y0.relative.shape[-1:], jnp.inf, dtype=jnp.result_type(t0))
-        return t1, (state, never, never[0] if never.size else jnp.asarray(jnp.inf))
-
-    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
-                        controller_state):
-        norm = self.controller.norm
-        if hasattr(norm, "at_state"):
-            norm = norm.at_state(y0, y1_candidate)
-        controller = eqx.tree_at(lambda c: c.norm, self.controller, norm)
-        if self.body_radius is None:
-            return controller.adapt_step_size(t0, t1, y0, y1_candidate, args, y_error,
-                                              error_order, controller_state)
-        inner, t_f, t_l = controller_state
-        keep, next_t0, next_t1, jump, inner, result = controller.adapt_step_size(
-            t0, t1, y0, y1_candidate, args, y_error, error_order, inner
-        )
-        r_l, rel = y1_candidate.leader[0], y1_candidate.relative  # relative is (6, N)
-        r_f = jnp.sqrt((r_l + rel[0]) ** 2 + rel[1] ** 2 + rel[2] ** 2)
-        t_f = jnp.where(keep & (r_f <= self.body_radius) & jnp.isinf(t_f), t1, t_f)
-        t_l = jnp.where(keep & (r_l <= self.body_radius) & jnp.isinf(t_l), t1, t_l)
-        return keep, next_t0, next_t1, jump, (inner, t_f, t_l), result
-
-
-def step_controller(norm, ts, step_to_outputs, jump_ts=None, body_radius=None):
-    """PID control on `norm` of the raw error (atol=1, rtol=0 hand it over unscaled; the
-    norm applies each satellite's own scales, rebuilt per step where it can),
-    optionally ending steps on `ts` and on the discontinuities `jump_ts`; with
-    `body_radius`, surface crossings at step ends are recorded in the controller's
-    state."""
-    controller = _CurrentStateScales(
-        diffrax.PIDController(rtol=0.0, atol=1.0, norm=norm), body_radius=body_radius
-    )
-    if step_to_outputs or jump_ts is not None:
-        # Dense-output interpolation is not error-controlled: near perigee at e = 0.74 it
-        # alone costs millimetres. Ending steps on the output times avoids it.
-        controller = diffrax.ClipStepSizeController(
-            controller, step_ts=ts if step_to_outputs else None, jump_ts=jump_ts
-        )
-    return controller
-
-
-# A follower's error is controlled relative to its initial separation until that has
-# grown 50-fold, then relative to a fiftieth of its current one. Near-circular and
-# moderately eccentric formations (bounded ones at e = 0.74 swing ~7-fold; a follower
-# drifting ~30 km per LEO orbit from 1 km) keep the fixed scale, and with it their
-# accuracy, step counts and smooth dependence on the inputs (finite differences through
-# the solve). At e = 0.999 the separation grows ~2000-fold from perigee to apogee: a
-# fixed scale needed 8e5 steps per orbit, this 1.6e4 (a tenth instead of a fiftieth:
-# 4e3, but the FD checks of tests/test_sensitivity.py then see the looser drifting
-# follower's step pattern change, at 1e-5 of the derivative).
-_FOLLOWER_GROWTH = 50.0
-
-
-def _position_scale(sep, rtol, atol):
-    # Velocities are scaled by the mean motion times this (see _FormationNorm): a
-    # velocity error dv shifts the follower's semi-major axis and so grows into
-    # along-track drift ~ dv / n per orbit.
-    return rtol * sep + atol
-
-
-def _adjoint(adjoint):
-    if adjoint == "reverse":
-        return diffrax.RecursiveCheckpointAdjoint()
-    if adjoint == "forward":
-        return diffrax.ForwardMode()
-    if isinstance(adjoint, diffrax.AbstractAdjoint):
-        return adjoint
-    raise ValueError(
-        f"adjoint must be 'reverse', 'forward' or a diffrax.AbstractAdjoint, got {adjoint!r}"
-    )
 
 
 @eqx.filter_jit
@@ -352,19 +211,6 @@ def _raise_if_below_surface(traj: "Trajectory", body: Body):
     return traj
 
 
-def check_times(ts):
-    ts = jnp.asarray(ts)
-    if ts.ndim != 1 or ts.shape[0] < 2:
-        raise ValueError(f"ts must be a 1-d array of at least 2 times, got shape {ts.shape}")
-    xp = array_namespace(ts)
-    vals = require_finite(host_values(ts), "ts")
-    steps = xp.diff(vals)
-    vals = require(
-        vals, steps <= 0, "ts must be strictly increasing; step ts[i+1] - ts[i]", shown=steps
-    )
-    return ts if xp is np else vals
-
-
 def check_relative(rel0, leader0, body, name="rel0"):
     rel0 = jnp.asarray(rel0)
     check_last_axis(rel0, 6, name, max_ndim=2)
@@ -409,15 +255,16 @@ def propagate(
     *,
     model: Literal["nonlinear", "linear"] = "nonlinear",
     body: Body = EARTH,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    adjoint="reverse",
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    adjoint=UNSET,
     throw: bool = True,
-    progress_meter: diffrax.AbstractProgressMeter | None = None,
-    dt0: float | None = None,
-    step_to_outputs: bool = True,
+    progress_meter: diffrax.AbstractProgressMeter | None = UNSET,
+    dt0: float | None = UNSET,
+    step_to_outputs: bool = UNSET,
     disturbance=None,
 ) -> Trajectory:
     """Propagate a J2 leader and its followers.
@@ -437,15 +284,21 @@ def propagate(
       follower's per-step error relative to its own separation (see `linear_stm`) and
       `atol` is unused, since a linear model has no separation scale.
     - `body`: central body constants; differentiable.
-    - `rtol`: relative accuracy of each step, 0 < rtol < 1: for the leader relative to
-      its orbit (r, v, h, 1 rad), for each follower relative to its initial separation
-      or a fiftieth of its current one, whichever is larger. Following the current
-      separation keeps highly eccentric orbits affordable from any starting point.
-    - `atol`: floor on each follower's per-step position error, km, >= 0 (velocities
-      use the same times the mean motion); 0 only if no follower starts at the leader.
+    - `options`: a `SolverOptions` holding the solver options (`rtol`, `atol`, `solver`,
+      `max_steps`, `adjoint`, `progress_meter`, `dt0`, `step_to_outputs`); default
+      `SolverOptions()`, whose defaults are those given below. Each of these keywords
+      that is given replaces that field of `options`.
+    - `rtol`: relative accuracy of each step, 0 < rtol < 1 (default 1e-11): for the
+      leader relative to its orbit (r, v, h, 1 rad), for each follower relative to its
+      initial separation or a fiftieth of its current one, whichever is larger.
+      Following the current separation keeps highly eccentric orbits affordable from
+      any starting point.
+    - `atol`: floor on each follower's per-step position error, km, >= 0 (default
+      1e-12; velocities use the same times the mean motion); 0 only if no follower
+      starts at the leader.
     - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
-    - `max_steps`: a positive integer; the solve fails (see `throw`) if it needs more
-      steps.
+    - `max_steps`: a positive integer (default 1,000,000); the solve fails (see
+      `throw`) if it needs more steps.
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
       `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`.
       `jax.jacfwd` at the default raises a `TypeError` saying to pass
@@ -489,9 +342,14 @@ def propagate(
     if model not in ("nonlinear", "linear"):
         raise ValueError(f"model must be 'nonlinear' or 'linear', got {model!r}")
     # Options first: all are host values, so a bad one costs no tracing or compilation.
-    rtol, atol = check_rtol(rtol), check_atol(atol)
-    max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
-    adjoint_ = _adjoint(adjoint)
+    options = solver_options(
+        options, rtol=rtol, atol=atol, solver=solver, max_steps=max_steps, adjoint=adjoint,
+        progress_meter=progress_meter, dt0=dt0, step_to_outputs=step_to_outputs,
+    )
+    reject_accuracy(options, "propagate")
+    rtol, atol, max_steps, dt0 = options.rtol, options.atol, options.max_steps, options.dt0
+    adjoint, adjoint_ = options.adjoint, options.diffrax_adjoint()
+    step_to_outputs, progress_meter = options.step_to_outputs, options.progress_meter
     body = check_body(body)
     leader0 = jnp.asarray(leader0)
     rel0 = jnp.asarray(rel0)
@@ -514,7 +372,7 @@ def propagate(
         x if x.dtype == dtype and getattr(x, "weak_type", True) is False else x.astype(dtype)
         for x in (leader0, rel, ts)
     )
-    solver = diffrax.Dopri8() if solver is None else solver
+    solver = options.diffrax_solver()
     if disturbance is not None:
         if model != "nonlinear":
             raise ValueError(f"disturbance is supported with model='nonlinear' only, got {model!r}")
@@ -524,8 +382,6 @@ def propagate(
     meter = progress_meter or diffrax.NoProgressMeter()
     with _forward_mode_hint(adjoint):
         if model == "linear":
-            from ._linear import _apply_stm, _solve_stm  # _linear imports this module
-
             ts_out, leader, stm, num_steps, result = _solve_stm(
                 leader0, ts, body, rtol, solver, max_steps, adjoint_, throw, meter, dt0,
                 bool(step_to_outputs),

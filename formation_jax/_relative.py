@@ -5,10 +5,13 @@ C^T (v_f - v_l) = rho' + w x rho, with w = (w_x, 0, w_z) the frame's angular vel
 whose w_x comes from J2 (the out-of-plane acceleration of the leader).
 """
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._disturbance import as_formation_disturbance
+from ._dynamics import _leader_kinematics
 from ._frames import check_eci_state, eci_from_leader, leader_from_eci, lvlh_to_eci_matrix
 from ._validate import check_last_axis, require_finite
 
@@ -33,11 +36,6 @@ def lvlh_angular_velocity(
 
 
 def _disturbed_w_x(leader, body, t, disturbance, w_x):
-    import jax
-
-    from ._disturbance import as_formation_disturbance
-    from ._dynamics import _leader_kinematics
-
     model = as_formation_disturbance(disturbance).leader
     if model is None:
         return w_x

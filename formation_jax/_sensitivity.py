@@ -19,17 +19,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._disturbance import check_disturbance
 from ._frames import check_leader
-from ._propagate import (
-    DEFAULT_ATOL,
-    DEFAULT_MAX_STEPS,
-    DEFAULT_RTOL,
-    Trajectory,
-    check_relative,
-    check_times,
-    propagate,
-)
-from ._validate import require
+from ._propagate import Trajectory, check_relative, propagate
+from ._solver import UNSET, SolverOptions, solver_options
+from ._validate import check_times, require
 
 
 class StateTransition(eqx.Module):
@@ -93,11 +87,15 @@ def _prepare(leader0, rel0, ts, body):
     return leader0.astype(dtype), rel.astype(dtype), ts.astype(dtype), body, single
 
 
-def _solver_options(rtol, atol, solver, max_steps, dt0):
-    return dict(rtol=float(rtol), atol=float(atol), solver=solver, max_steps=max_steps, dt0=dt0)
+def _propagate_kwargs(options, rtol, atol, solver, max_steps, dt0):
+    """`propagate`'s keywords for the solves of a sensitivity: one `SolverOptions`."""
+    options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
+                             max_steps=max_steps, dt0=dt0)
+    return dict(options=options)
 
 
 def _forward(leader0, rel0, ts, body, options):
+    # Forward mode whatever options.adjoint says: the keyword replaces the field.
     traj = propagate(leader0, rel0, ts, body=body, adjoint="forward", **options)
     return traj.leader, traj.relative
 
@@ -126,11 +124,12 @@ def stm(
     *,
     body: Body = EARTH,
     wrt_leader: bool = True,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    dt0: float | None = None,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    dt0: float | None = UNSET,
     disturbance=None,
 ) -> StateTransition:
     """State-transition matrices of the nonlinear J2 formation, for every follower at once.
@@ -145,17 +144,20 @@ def stm(
     `(T,)` s, `body`, `disturbance`, and the solver options. `wrt_leader=False` skips
     the derivatives with respect to the leader (half the cost).
 
+    **Solver options:** `options`, a `SolverOptions` (default `SolverOptions()`); each
+    of the keywords `rtol`, `atol`, `solver`, `max_steps`, `dt0` that is given replaces
+    that field of `options`. The solves run in forward mode whatever
+    `options.adjoint` says.
+
     **Returns:** a `StateTransition` with `rel_rel` `(T, N, 6, 6)`, `rel_leader`
     `(T, N, 6, 6)` and `leader_leader` `(T, 6, 6)`.
     """
+    kwargs = _propagate_kwargs(options, rtol, atol, solver, max_steps, dt0)
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)
-    options = _solver_options(rtol, atol, solver, max_steps, dt0)
     if disturbance is not None:
-        from ._disturbance import check_disturbance
-
         span = (float(ts[0]), float(ts[-1]))
-        options["disturbance"] = check_disturbance(disturbance, rel.shape[0], span)
-    leader, relative, rr, rl, ll = _stm(leader0, rel, ts, body, options, bool(wrt_leader))
+        kwargs["disturbance"] = check_disturbance(disturbance, rel.shape[0], span)
+    leader, relative, rr, rl, ll = _stm(leader0, rel, ts, body, kwargs, bool(wrt_leader))
     if single:
         relative, rr = relative[:, 0], rr[:, 0]
         rl = None if rl is None else rl[:, 0]
@@ -189,11 +191,12 @@ def state_transition_tensors(
     *,
     wrt: str = "rel",
     body: Body = EARTH,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    dt0: float | None = None,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    dt0: float | None = UNSET,
 ) -> StateTransitionTensors:
     """First- and second-order state-transition tensors d rel(t)/dz and d^2 rel(t)/dz^2.
 
@@ -204,12 +207,17 @@ def state_transition_tensors(
 
     **Returns:** `StateTransitionTensors` with `first` `(T, N, 6, m)` and `second`
     `(T, N, 6, m, m)`; see there for the expansion they define.
+
+    **Solver options:** `options`, a `SolverOptions` (default `SolverOptions()`); each
+    of the keywords `rtol`, `atol`, `solver`, `max_steps`, `dt0` that is given replaces
+    that field of `options`. The solves run in forward mode whatever
+    `options.adjoint` says.
     """
     if wrt not in ("rel", "leader", "both"):
         raise ValueError(f"wrt must be 'rel', 'leader' or 'both', got {wrt!r}")
+    kwargs = _propagate_kwargs(options, rtol, atol, solver, max_steps, dt0)
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)
-    options = _solver_options(rtol, atol, solver, max_steps, dt0)
-    leader, relative, first, second = _stt(leader0, rel, ts, body, options, wrt)
+    leader, relative, first, second = _stt(leader0, rel, ts, body, kwargs, wrt)
     if single:
         relative, first, second = relative[:, 0], first[:, 0], second[:, 0]
     return StateTransitionTensors(ts, leader, relative, first, second, wrt)
@@ -229,11 +237,12 @@ def body_sensitivity(
     ts: Float[ArrayLike, " T"],
     *,
     body: Body = EARTH,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    dt0: float | None = None,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    dt0: float | None = UNSET,
 ) -> tuple[Body, Body]:
     """Derivatives of the trajectory with respect to every field of `body`.
 
@@ -243,10 +252,15 @@ def body_sensitivity(
     the leader states `(T, 6)` and of the relative states `(T, N, 6)` (or `(T, 6)` for a
     single follower) with respect to that field: e.g. `d_rel.j2` is d rel(t) / d J2 in
     km and km/s per unit J2, `d_rel.mu` per km^3/s^2.
+
+    **Solver options:** `options`, a `SolverOptions` (default `SolverOptions()`); each
+    of the keywords `rtol`, `atol`, `solver`, `max_steps`, `dt0` that is given replaces
+    that field of `options`. The solves run in forward mode whatever
+    `options.adjoint` says.
     """
+    kwargs = _propagate_kwargs(options, rtol, atol, solver, max_steps, dt0)
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)
-    options = _solver_options(rtol, atol, solver, max_steps, dt0)
-    d_leader, d_rel = _body_jac(leader0, rel, ts, body, options)
+    d_leader, d_rel = _body_jac(leader0, rel, ts, body, kwargs)
     if single:
         d_rel = jax.tree.map(lambda x: x[:, 0], d_rel)
     return d_leader, d_rel
@@ -271,11 +285,12 @@ def trajectory_value_and_grad(
     *,
     body: Body = EARTH,
     checkpoints: int | None = None,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
-    solver: diffrax.AbstractSolver | None = None,
-    max_steps: int = DEFAULT_MAX_STEPS,
-    dt0: float | None = None,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
+    solver: diffrax.AbstractSolver | None = UNSET,
+    max_steps: int = UNSET,
+    dt0: float | None = UNSET,
 ) -> tuple[Array, tuple[Array, Array, Body]]:
     """A scalar cost of a trajectory and its gradient, by reverse-mode AD.
 
@@ -291,15 +306,35 @@ def trajectory_value_and_grad(
 
     **Returns:** `(value, (d_leader0 (6,), d_rel0 (N, 6) or (6,), d_body))`, where
     `d_body` is a `Body` of derivatives with respect to mu, radius and J2.
+
+    **Solver options:** `options`, a `SolverOptions` (default `SolverOptions()`); each
+    of the keywords `rtol`, `atol`, `solver`, `max_steps`, `dt0` that is given replaces
+    that field of `options`. Reverse mode: `options.adjoint`
+    `"reverse"` (default) means `diffrax.RecursiveCheckpointAdjoint(checkpoints)`; a
+    `diffrax.AbstractAdjoint` there is used as it is (then `checkpoints` must be
+    `None`); `"forward"` is a `ValueError`.
     """
+    kwargs = _propagate_kwargs(options, rtol, atol, solver, max_steps, dt0)
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)
     if checkpoints is not None:
         require(checkpoints, checkpoints < 1, "checkpoints must be a positive integer",
                 shown=checkpoints)
-    options = _solver_options(rtol, atol, solver, max_steps, dt0)
-    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
+    adjoint = kwargs["options"].adjoint
+    if adjoint == "forward":
+        raise ValueError(
+            "trajectory_value_and_grad is reverse mode: options.adjoint must be 'reverse' "
+            "or a diffrax.AbstractAdjoint, got 'forward'"
+        )
+    if isinstance(adjoint, diffrax.AbstractAdjoint):
+        if checkpoints is not None:
+            raise ValueError(
+                f"give checkpoints or an adjoint in options, not both: checkpoints="
+                f"{checkpoints!r}, options.adjoint={adjoint!r}"
+            )
+    else:
+        adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
     value, (g_leader, g_rel, g_body) = _value_and_grad(
-        cost, leader0, rel, ts, body, options, adjoint, single
+        cost, leader0, rel, ts, body, kwargs, adjoint, single
     )
     if single:
         g_rel = g_rel[0]

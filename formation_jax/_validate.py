@@ -97,6 +97,21 @@ def warn_if_low_precision(x, name: str):
         )
 
 
+def check_times(ts):
+    """`ts` as a jax array of output times, s: 1-d, at least 2, finite and strictly
+    increasing (concrete values checked on the host, traced ones in the graph)."""
+    ts = jnp.asarray(ts)
+    if ts.ndim != 1 or ts.shape[0] < 2:
+        raise ValueError(f"ts must be a 1-d array of at least 2 times, got shape {ts.shape}")
+    xp = array_namespace(ts)
+    vals = require_finite(host_values(ts), "ts")
+    steps = xp.diff(vals)
+    vals = require(
+        vals, steps <= 0, "ts must be strictly increasing; step ts[i+1] - ts[i]", shown=steps
+    )
+    return ts if xp is np else vals
+
+
 # ------------------------------------------------------------------ solver options
 # Options are Python numbers fixed per compiled solve, so they are always checked on the
 # host, before anything is traced or compiled.
