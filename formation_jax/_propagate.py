@@ -20,7 +20,9 @@ from ._frames import check_leader
 from ._linear import _apply_stm, _solve_stm
 from ._relative import eci_from_relative
 
-# Re-exported: benchmarks and older code read these from here.
+# The defaults, norm and controller live in _solver (below _linear and this module);
+# the names not used here stay importable from here for the benchmarks
+# (fj._propagate.DEFAULT_RTOL) and older code.
 from ._solver import (  # noqa: F401
     _FOLLOWER_GROWTH,
     DEFAULT_ATOL,
@@ -37,7 +39,7 @@ from ._solver import (  # noqa: F401
     solver_options,
     step_controller,
 )
-from ._validate import (  # noqa: F401
+from ._validate import (
     array_namespace,
     check_last_axis,
     check_times,

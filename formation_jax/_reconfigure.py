@@ -28,6 +28,7 @@ from ._control import discretize_control
 from ._disturbance import FormationDisturbance, PiecewiseThrust
 from ._elements import leader_mean_motion
 from ._propagate import propagate
+from ._solver import UNSET, SolverOptions, solver_options
 
 
 class Reconfiguration(eqx.Module):
@@ -126,8 +127,9 @@ def reconfigure(
     smoothing: float = 1e-3,
     newton_iterations: int = 4,
     tolerance: float = 1e-7,
-    rtol: float = 1e-11,
-    atol: float = 1e-12,
+    options: SolverOptions | None = None,
+    rtol: float = UNSET,
+    atol: float = UNSET,
 ) -> Reconfiguration:
     """Minimum-delta-v piecewise-constant LVLH thrust from one relative orbit to another.
 
@@ -145,7 +147,10 @@ def reconfigure(
       by n d / duration, so `smoothing` and `learning_rate` are relative numbers.
     - `newton_iterations`, `tolerance`: nonlinear corrections, stopped once the terminal
       position error is below `tolerance` km.
-    - `rtol`, `atol`: as `propagate`.
+    - `options`, `rtol`, `atol`: solver options as `propagate` (a `SolverOptions`,
+      default `SolverOptions()`; each of these keywords that is given replaces that
+      field of `options`). `options.rtol` is also the accuracy of the linear model's
+      discretization (`discretize_control`), which has its own solver.
 
     **Returns:** a `Reconfiguration`.
     """
@@ -159,14 +164,14 @@ def reconfigure(
     if int(n_segments) != n_segments or n_segments < 3:
         raise ValueError(f"n_segments must be an integer >= 3, got {n_segments!r}")
     n_segments = int(n_segments)
-    options = dict(rtol=float(rtol), atol=float(atol))
+    options = dict(options=solver_options(options, rtol=rtol, atol=atol))
     grid = jnp.linspace(0.0, float(duration), n_segments + 1, dtype=leader0.dtype)
     ends = grid[jnp.array([0, -1])]
     target = propagate(leader0, rel_target, ends, body=body, **options).relative[-1]
     free = propagate(leader0, rel_start, ends, body=body, **options).relative[-1]
 
     # Terminal sensitivity M (6, 3K) of the linear model: M_k = Phi(t_f, t_k+1) Gamma_k.
-    dc = discretize_control(leader0, grid, body=body, rtol=rtol)
+    dc = discretize_control(leader0, grid, body=body, rtol=options["options"].rtol)
     phis, gammas = np.asarray(dc.phi), np.asarray(dc.gamma)
     blocks, after = [], np.eye(6)
     for k in range(n_segments - 1, -1, -1):

@@ -197,12 +197,12 @@ class SolverOptions(eqx.Module):
     """Options of the solver, shared by every entry point that integrates the formation.
 
     `propagate`, `linear_stm`, `stm`, `body_sensitivity`, `state_transition_tensors`,
-    `trajectory_value_and_grad`, `predict_covariance`, `monte_carlo` and
-    `design_bounded` take one as `options=`. Their keywords of the same names still
-    work: a keyword that is given replaces that field of `options` (or of the default
-    `SolverOptions()` when `options` is not given), e.g.
-    `propagate(..., options=opts, rtol=1e-9)` runs at `rtol=1e-9` with the rest of
-    `opts`.
+    `trajectory_value_and_grad`, `predict_covariance`, `monte_carlo`, `design_bounded`
+    and `reconfigure` take one as `options=` (`fidelity_study` passes it on to
+    `propagate`). Their keywords of the same names still work: a keyword that is given
+    replaces that field of `options` (or of the default `SolverOptions()` when `options`
+    is not given), e.g. `propagate(..., options=opts, rtol=1e-9)` runs at `rtol=1e-9`
+    with the rest of `opts`.
 
     **Fields** (keyword-only; every one is checked when the object is built, and a bad
     value raises `ValueError` naming the field):
