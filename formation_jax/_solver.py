@@ -3,7 +3,8 @@
 Shared by every solve of the package: `propagate`, the STM solve of the linear model,
 the sensitivities, covariance prediction, Monte Carlo and the design loop take their
 options as one `SolverOptions`, and the nonlinear and STM solves size their steps with
-the controller defined here. This module sits below all of them and imports none.
+the controller defined here. This module sits below all of them and imports none of
+them (only the dynamics' state type and the input checks).
 """
 
 import dataclasses
@@ -25,7 +26,6 @@ from ._validate import _number, check_atol, check_dt0, check_max_steps, check_rt
 DEFAULT_RTOL = 1e-11
 DEFAULT_ATOL = 1e-12  # km: a 1 nm floor on each follower's position error per step
 DEFAULT_MAX_STEPS = 1_000_000
-
 
 
 class _FormationNorm(eqx.Module):
