@@ -17,6 +17,17 @@ from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
 from ._elements import leader_mean_motion
 from ._frames import check_leader
+from ._fused import (
+    CHUNK,
+    FormationDopri8,
+    _pad,
+    chunk_layout,
+    solve_chunked,
+    split,
+    split_disturbed_formation_field,
+    split_formation_field,
+    unsplit,
+)
 from ._relative import eci_from_relative
 from ._validate import (
     array_namespace,
@@ -117,8 +128,7 @@ class _FormationNorm(eqx.Module):
         # One square root per follower: the larger squared separation of the step's ends.
         # Scales only choose step sizes, so no derivative flows through them.
         y0, y1 = jax.lax.stop_gradient((y0, y1))
-        sep2 = jnp.maximum(jnp.sum(y0.relative[:3] ** 2, axis=0),
-                           jnp.sum(y1.relative[:3] ** 2, axis=0))
+        sep2 = jnp.maximum(_sum3(y0.relative, 0), _sum3(y1.relative, 0))
         sep = jnp.maximum(self.initial_separation, jnp.sqrt(sep2) / _FOLLOWER_GROWTH)
         return eqx.tree_at(
             lambda s: s.position_scale, self, _position_scale(sep, self.rtol, self.atol)
@@ -126,13 +136,18 @@ class _FormationNorm(eqx.Module):
 
     def __call__(self, err: FormationState):
         leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
-        # Followers are (6, N) inside the solve.
         inv = 1 / self.position_scale
         inv_v = inv / self.mean_motion
-        pos2 = jnp.sum(err.relative[:3] ** 2, axis=0) * inv**2
-        vel2 = jnp.sum(err.relative[3:] ** 2, axis=0) * inv_v**2
+        pos2 = _sum3(err.relative, 0) * inv**2
+        vel2 = _sum3(err.relative, 3) * inv_v**2
         followers = jnp.sqrt((pos2 + vel2) / 6)
         return jnp.maximum(leader, jnp.max(followers, initial=0.0))
+
+
+def _sum3(rel, k):
+    """rel[k]^2 + rel[k+1]^2 + rel[k+2]^2 for followers stored (6, N) or as six (N,)
+    arrays (both index the same way)."""
+    return rel[k] ** 2 + rel[k + 1] ** 2 + rel[k + 2] ** 2
 
 
 def leader_error_scale(leader0, rtol):
@@ -174,7 +189,7 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         t1, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
         if self.body_radius is None:
             return t1, state
-        never = jnp.full(y0.relative.shape[-1:], jnp.inf, dtype=jnp.result_type(t0))
+        never = jnp.full(jnp.shape(y0.relative[0]), jnp.inf, dtype=jnp.result_type(t0))
         return t1, (state, never, never[0] if never.size else jnp.asarray(jnp.inf))
 
     def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
@@ -190,7 +205,7 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         keep, next_t0, next_t1, jump, inner, result = controller.adapt_step_size(
             t0, t1, y0, y1_candidate, args, y_error, error_order, inner
         )
-        r_l, rel = y1_candidate.leader[0], y1_candidate.relative  # relative is (6, N)
+        r_l, rel = y1_candidate.leader[0], y1_candidate.relative  # (6, N) or six (N,)
         r_f = jnp.sqrt((r_l + rel[0]) ** 2 + rel[1] ** 2 + rel[2] ** 2)
         t_f = jnp.where(keep & (r_f <= self.body_radius) & jnp.isinf(t_f), t1, t_f)
         t_l = jnp.where(keep & (r_l <= self.body_radius) & jnp.isinf(t_l), t1, t_l)
@@ -246,33 +261,42 @@ def _adjoint(adjoint):
     )
 
 
-@eqx.filter_jit
-def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
-                     progress_meter, dt0, step_to_outputs, disturbance=None,
-                     host_checked=False):
-    del host_checked  # static: keeps the callback-free trace apart in jit's cache
-    sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
+def _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
+                 progress_meter, dt0, step_to_outputs, disturbance):
+    """One diffrax solve of the leader and a block of followers, `rel` six (n,) arrays.
+
+    The fused solver (`FormationDopri8`) works on the six arrays as they are; another
+    diffrax solver gets them stacked (6, n), the layout its generic step vectorizes best.
+    Returns (ts, leader (T, 6), relative six (T, n), accepted steps, result, step-end
+    surface times (n,) and the leader's)."""
+    split_layout = isinstance(solver, FormationDopri8)
+    sep0 = jnp.sqrt(rel[0] ** 2 + rel[1] ** 2 + rel[2] ** 2)
     norm = _FormationNorm(
         leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
         leader_mean_motion(leader0, body), sep0,
     )
-    field, args, jumps = functools.partial(formation_field, follower_axis=1), body, None
+    if split_layout:
+        field = split_formation_field
+        if disturbance is not None:
+            field = split_disturbed_formation_field
+    else:
+        field = functools.partial(formation_field, follower_axis=1)
+        if disturbance is not None:
+            field = functools.partial(disturbed_formation_field, follower_axis=1)
+    args, jumps = body, None
     if disturbance is not None:
-        field = functools.partial(disturbed_formation_field, follower_axis=1)
         args = (body, disturbance)
         jumps = disturbance.jump_times()
         # Steps end on the jumps of piecewise-constant thrust.
         jumps = None if jumps is None else jumps.astype(ts.dtype)
     controller = step_controller(norm, ts, step_to_outputs, jumps, body.radius)
-    # Followers are stored (6, N) inside the solve: each state component is then
-    # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
         solver,
         t0=ts[0],
         t1=ts[-1],
         dt0=dt0,
-        y0=FormationState(leader0, rel0.T),
+        y0=FormationState(leader0, rel if split_layout else jnp.stack(rel)),
         args=args,
         saveat=diffrax.SaveAt(ts=ts, controller_state=True),
         stepsize_controller=controller,
@@ -281,12 +305,81 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         throw=throw,
         progress_meter=progress_meter,
     )
-    relative = jnp.swapaxes(sol.ys.relative, -1, -2)
-    t_f, t_l = surface_times(sol.ts, sol.ys.leader, relative, body.radius)
+    relative = sol.ys.relative
+    if not split_layout:
+        relative = tuple(relative[:, k] for k in range(6))
     state = sol.controller_state
-    _, t_f_step, t_l_step = getattr(state, "inner_state", state)
-    surface = jnp.minimum(t_f, t_f_step), jnp.minimum(t_l, t_l_step)
-    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result, surface
+    _, t_f, t_l = getattr(state, "inner_state", state)
+    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result, t_f, t_l
+
+
+def _per_follower_leaves(disturbance):
+    """(batched, rest) of the followers' disturbance model: the leaves with one entry
+    per follower, which are chunked with the followers, and the shared rest."""
+    if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
+        return None, disturbance
+    mask = jax.tree_util.tree_map_with_path(disturbance._batched, disturbance.followers)
+    batched, shared = eqx.partition(disturbance.followers, mask)
+    return batched, eqx.tree_at(lambda d: d.followers, disturbance, shared)
+
+
+@eqx.filter_jit
+def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
+                     progress_meter, dt0, step_to_outputs, disturbance=None,
+                     host_checked=False, devices=None):
+    del host_checked  # static: keeps the callback-free trace apart in jit's cache
+    if solver is None:
+        solver = FormationDopri8(dense=not step_to_outputs)
+    n = rel0.shape[0]
+    parts = 1 if devices is None else len(devices)
+    n_chunks, chunk = chunk_layout(n, CHUNK, parts)
+    total = parts * n_chunks * chunk
+    rel = _pad(split(rel0), total)
+    batched, shared = _per_follower_leaves(disturbance)
+    batched = jax.tree.map(lambda x: _pad((x,), total)[0], batched)
+
+    def block(leader0, rel_and_params):
+        rel, params = rel_and_params
+        dist = shared
+        if params is not None:
+            dist = eqx.tree_at(lambda d: d.followers, shared,
+                               eqx.combine(params, shared.followers))
+        return _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint,
+                            throw, progress_meter, dt0, step_to_outputs, dist)
+
+    def local(leader0, rel, params):
+        m = rel[0].shape[0] // chunk
+        blocks = (tuple(r.reshape(m, chunk) for r in rel),
+                  jax.tree.map(lambda x: x.reshape(m, chunk, *x.shape[1:]), params))
+        return solve_chunked(block, leader0, blocks, m)
+
+    if parts == 1:
+        out = local(leader0, rel, batched)
+    else:
+        # An independent solve per device: each gets a share of the chunks and its own
+        # steps. The checks of values inside (diffrax's, equinox's) act on local data,
+        # so nothing gathers the whole formation onto one device.
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("followers",))
+        f, rep = jax.sharding.PartitionSpec("followers"), jax.sharding.PartitionSpec()
+
+        def per_device(leader0, rel, params):
+            ts_, leader, relative, steps, result, t_f, t_l = local(leader0, rel, params)
+            return (ts_[None], leader[None], relative, steps[None],
+                    jax.tree.map(lambda c: c[None], result), t_f, t_l[None])
+
+        outs = jax.shard_map(
+            per_device, mesh=mesh, in_specs=(rep, f, f),
+            out_specs=(f, f, (jax.sharding.PartitionSpec(None, "followers"),) * 6, f, f, f, f),
+            check_vma=False,
+        )(leader0, rel, batched)
+        ts_, leader, relative, steps, result, t_f, t_l = outs
+        out = (ts_[0], leader[0], relative, jnp.max(steps), _worst_result(result), t_f,
+               jnp.min(t_l))
+    ts_out, leader, relative, steps, result, t_f_step, t_l_step = out
+    relative = unsplit(tuple(r[:, :n] for r in relative))
+    t_f, t_l = surface_times(ts_out, leader, relative, body.radius)
+    surface = jnp.minimum(t_f, t_f_step[:n]), jnp.minimum(t_l, t_l_step)
+    return ts_out, leader, relative, steps, result, surface
 
 
 def _first_below(ts, radius_t, body_radius):
@@ -419,6 +512,7 @@ def propagate(
     dt0: float | None = None,
     step_to_outputs: bool = True,
     disturbance=None,
+    devices=None,
 ) -> Trajectory:
     """Propagate a J2 leader and its followers.
 
@@ -443,7 +537,11 @@ def propagate(
       separation keeps highly eccentric orbits affordable from any starting point.
     - `atol`: floor on each follower's per-step position error, km, >= 0 (velocities
       use the same times the mean motion); 0 only if no follower starts at the leader.
-    - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
+    - `solver`: None (default): the formation solver, Dormand-Prince 8(7) with the
+      tableau, error estimate and step control of `diffrax.Dopri8`, written out for a
+      leader and many followers (followers in chunks of ~2,000 with their own step
+      sizes, shared between devices; see `devices`). Or any diffrax solver, e.g.
+      `diffrax.Dopri8()` for diffrax's generic implementation, solved in one piece.
     - `max_steps`: a positive integer; the solve fails (see `throw`) if it needs more
       steps.
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
@@ -514,7 +612,6 @@ def propagate(
         x if x.dtype == dtype and getattr(x, "weak_type", True) is False else x.astype(dtype)
         for x in (leader0, rel, ts)
     )
-    solver = diffrax.Dopri8() if solver is None else solver
     if disturbance is not None:
         if model != "nonlinear":
             raise ValueError(f"disturbance is supported with model='nonlinear' only, got {model!r}")
@@ -527,18 +624,19 @@ def propagate(
             from ._linear import _apply_stm, _solve_stm  # _linear imports this module
 
             ts_out, leader, stm, num_steps, result = _solve_stm(
-                leader0, ts, body, rtol, solver, max_steps, adjoint_, throw, meter, dt0,
+                leader0, ts, body, rtol, solver or diffrax.Dopri8(), max_steps, adjoint_, throw, meter, dt0,
                 bool(step_to_outputs),
             )
             relative = _apply_stm(stm, rel)
             t_f, t_l = _surface_times(ts_out, leader, relative, body.radius)
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
+            shards = _shard_devices(devices, rel.shape[0], host_checked)
             with _in_graph_checks_off(host_checked):
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
                     leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_,
                     throw and not host_checked, meter, dt0, bool(step_to_outputs),
-                    disturbance, host_checked,
+                    disturbance, host_checked, shards,
                 )
             if throw and host_checked and result != diffrax.RESULTS.successful:
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
@@ -548,6 +646,27 @@ def propagate(
     if throw:
         traj = _raise_if_below_surface(traj, body)
     return traj
+
+
+# Below this many followers per device, splitting costs more than it saves.
+MIN_FOLLOWERS_PER_DEVICE = 512
+
+
+def _shard_devices(devices, n, host_checked):
+    """The devices (a tuple, static for jit) to split `n` followers over, or None."""
+    if devices is None:
+        local = jax.local_devices()
+        if not host_checked or len(local) < 2 or n < 2 * MIN_FOLLOWERS_PER_DEVICE:
+            return None
+        devices = local
+    devices = tuple(devices)
+    if not devices or not all(isinstance(d, jax.Device) for d in devices):
+        raise ValueError(f"devices must be a non-empty sequence of jax devices, got {devices!r}")
+    if len(set(devices)) != len(devices):
+        raise ValueError(f"devices must not repeat a device, got {devices!r}")
+    if len(devices) == 1 or n < len(devices):
+        return None
+    return devices
 
 
 def _all_concrete(*trees) -> bool:
