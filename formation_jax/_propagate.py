@@ -17,10 +17,12 @@ from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
 from ._elements import leader_mean_motion
 from ._frames import check_leader
+from . import _fused
 from ._fused import (
     CHUNK,
     FormationDopri8,
     _pad,
+    _worst_result,
     chunk_layout,
     solve_chunked,
     split,
@@ -60,7 +62,8 @@ class Trajectory(eqx.Module):
     - `leader`: leader states (r, vx, h, raan, inc, theta), `(T, 6)`.
     - `relative`: LVLH relative states, `(T, N, 6)`, or `(T, 6)` for a single follower
       given as `(6,)`.
-    - `num_steps`: accepted solver steps (scalar int).
+    - `num_steps`: accepted solver steps (scalar int); where the followers were solved
+      in chunks (see `propagate`'s `solver`), the most that any chunk took.
     - `result`: a `diffrax.RESULTS` value; `diffrax.RESULTS.successful` unless the
       solve failed and `throw=False` was passed.
     - `surface_time`: per follower, `(*N)`, the time (s) at which it first went below the
@@ -326,13 +329,13 @@ def _per_follower_leaves(disturbance):
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
                      progress_meter, dt0, step_to_outputs, disturbance=None,
-                     host_checked=False, devices=None):
+                     host_checked=False, devices=None, chunk_size=CHUNK):
     del host_checked  # static: keeps the callback-free trace apart in jit's cache
     if solver is None:
         solver = FormationDopri8(dense=not step_to_outputs)
     n = rel0.shape[0]
     parts = 1 if devices is None else len(devices)
-    n_chunks, chunk = chunk_layout(n, CHUNK, parts)
+    n_chunks, chunk = chunk_layout(n, chunk_size, parts)
     total = parts * n_chunks * chunk
     rel = _pad(split(rel0), total)
     batched, shared = _per_follower_leaves(disturbance)
@@ -636,7 +639,7 @@ def propagate(
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
                     leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_,
                     throw and not host_checked, meter, dt0, bool(step_to_outputs),
-                    disturbance, host_checked, shards,
+                    disturbance, host_checked, shards, _fused.CHUNK,
                 )
             if throw and host_checked and result != diffrax.RESULTS.successful:
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
