@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from . import _solver
 from ._body import EARTH, Body, check_body
 from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
@@ -25,19 +26,29 @@ from ._relative import eci_from_relative
 # (fj._propagate.DEFAULT_RTOL) and older code.
 from ._solver import (  # noqa: F401
     _FOLLOWER_GROWTH,
+    CHUNK,
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,
     DEFAULT_RTOL,
     UNSET,
+    FormationDopri8,
     SolverOptions,
     _adjoint,
     _CurrentStateScales,
     _FormationNorm,
+    _pad,
     _position_scale,
+    _worst_result,
+    chunk_layout,
     leader_error_scale,
     reject_accuracy,
+    solve_chunked,
     solver_options,
+    split,
+    split_disturbed_formation_field,
+    split_formation_field,
     step_controller,
+    unsplit,
 )
 from ._validate import (
     array_namespace,
@@ -60,7 +71,8 @@ class Trajectory(eqx.Module):
     - `leader`: leader states (r, vx, h, raan, inc, theta), `(T, 6)`.
     - `relative`: LVLH relative states, `(T, N, 6)`, or `(T, 6)` for a single follower
       given as `(6,)`.
-    - `num_steps`: accepted solver steps (scalar int).
+    - `num_steps`: accepted solver steps (scalar int); where the followers were solved
+      in chunks (see `propagate`'s `solver`), the most that any chunk took.
     - `result`: a `diffrax.RESULTS` value; `diffrax.RESULTS.successful` unless the
       solve failed and `throw=False` was passed.
     - `surface_time`: per follower, `(*N)`, the time (s) at which it first went below the
@@ -107,33 +119,42 @@ class Trajectory(eqx.Module):
                                  t=self.ts[:, None], disturbance=disturbance)
 
 
-@eqx.filter_jit
-def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
-                     progress_meter, dt0, step_to_outputs, disturbance=None,
-                     host_checked=False):
-    del host_checked  # static: keeps the callback-free trace apart in jit's cache
-    sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
+def _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
+                 progress_meter, dt0, step_to_outputs, disturbance):
+    """One diffrax solve of the leader and a block of followers, `rel` six (n,) arrays.
+
+    The fused solver (`FormationDopri8`) works on the six arrays as they are; another
+    diffrax solver gets them stacked (6, n), the layout its generic step vectorizes best.
+    Returns (ts, leader (T, 6), relative six (T, n), accepted steps, result, step-end
+    surface times (n,) and the leader's)."""
+    split_layout = isinstance(solver, FormationDopri8)
+    sep0 = jnp.sqrt(rel[0] ** 2 + rel[1] ** 2 + rel[2] ** 2)
     norm = _FormationNorm(
         leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
         leader_mean_motion(leader0, body), sep0,
     )
-    field, args, jumps = functools.partial(formation_field, follower_axis=1), body, None
+    if split_layout:
+        field = split_formation_field
+        if disturbance is not None:
+            field = split_disturbed_formation_field
+    else:
+        field = functools.partial(formation_field, follower_axis=1)
+        if disturbance is not None:
+            field = functools.partial(disturbed_formation_field, follower_axis=1)
+    args, jumps = body, None
     if disturbance is not None:
-        field = functools.partial(disturbed_formation_field, follower_axis=1)
         args = (body, disturbance)
         jumps = disturbance.jump_times()
         # Steps end on the jumps of piecewise-constant thrust.
         jumps = None if jumps is None else jumps.astype(ts.dtype)
     controller = step_controller(norm, ts, step_to_outputs, jumps, body.radius)
-    # Followers are stored (6, N) inside the solve: each state component is then
-    # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
         solver,
         t0=ts[0],
         t1=ts[-1],
         dt0=dt0,
-        y0=FormationState(leader0, rel0.T),
+        y0=FormationState(leader0, rel if split_layout else jnp.stack(rel)),
         args=args,
         saveat=diffrax.SaveAt(ts=ts, controller_state=True),
         stepsize_controller=controller,
@@ -142,12 +163,81 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         throw=throw,
         progress_meter=progress_meter,
     )
-    relative = jnp.swapaxes(sol.ys.relative, -1, -2)
-    t_f, t_l = surface_times(sol.ts, sol.ys.leader, relative, body.radius)
+    relative = sol.ys.relative
+    if not split_layout:
+        relative = tuple(relative[:, k] for k in range(6))
     state = sol.controller_state
-    _, t_f_step, t_l_step = getattr(state, "inner_state", state)
-    surface = jnp.minimum(t_f, t_f_step), jnp.minimum(t_l, t_l_step)
-    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result, surface
+    _, t_f, t_l = getattr(state, "inner_state", state)
+    return sol.ts, sol.ys.leader, relative, sol.stats["num_accepted_steps"], sol.result, t_f, t_l
+
+
+def _per_follower_leaves(disturbance):
+    """(batched, rest) of the followers' disturbance model: the leaves with one entry
+    per follower, which are chunked with the followers, and the shared rest."""
+    if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
+        return None, disturbance
+    mask = jax.tree_util.tree_map_with_path(disturbance._batched, disturbance.followers)
+    batched, shared = eqx.partition(disturbance.followers, mask)
+    return batched, eqx.tree_at(lambda d: d.followers, disturbance, shared)
+
+
+@eqx.filter_jit
+def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
+                     progress_meter, dt0, step_to_outputs, disturbance=None,
+                     host_checked=False, devices=None, chunk_size=CHUNK):
+    del host_checked  # static: keeps the callback-free trace apart in jit's cache
+    if solver is None:
+        solver = FormationDopri8(dense=not step_to_outputs)
+    n = rel0.shape[0]
+    parts = 1 if devices is None else len(devices)
+    n_chunks, chunk = chunk_layout(n, chunk_size, parts)
+    total = parts * n_chunks * chunk
+    rel = _pad(split(rel0), total)
+    batched, shared = _per_follower_leaves(disturbance)
+    batched = jax.tree.map(lambda x: _pad((x,), total)[0], batched)
+
+    def block(leader0, rel_and_params):
+        rel, params = rel_and_params
+        dist = shared
+        if params is not None:
+            dist = eqx.tree_at(lambda d: d.followers, shared,
+                               eqx.combine(params, shared.followers))
+        return _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint,
+                            throw, progress_meter, dt0, step_to_outputs, dist)
+
+    def local(leader0, rel, params):
+        m = rel[0].shape[0] // chunk
+        blocks = (tuple(r.reshape(m, chunk) for r in rel),
+                  jax.tree.map(lambda x: x.reshape(m, chunk, *x.shape[1:]), params))
+        return solve_chunked(block, leader0, blocks, m)
+
+    if parts == 1:
+        out = local(leader0, rel, batched)
+    else:
+        # An independent solve per device: each gets a share of the chunks and its own
+        # steps. The checks of values inside (diffrax's, equinox's) act on local data,
+        # so nothing gathers the whole formation onto one device.
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("followers",))
+        f, rep = jax.sharding.PartitionSpec("followers"), jax.sharding.PartitionSpec()
+
+        def per_device(leader0, rel, params):
+            ts_, leader, relative, steps, result, t_f, t_l = local(leader0, rel, params)
+            return (ts_[None], leader[None], relative, steps[None],
+                    jax.tree.map(lambda c: c[None], result), t_f, t_l[None])
+
+        outs = jax.shard_map(
+            per_device, mesh=mesh, in_specs=(rep, f, f),
+            out_specs=(f, f, (jax.sharding.PartitionSpec(None, "followers"),) * 6, f, f, f, f),
+            check_vma=False,
+        )(leader0, rel, batched)
+        ts_, leader, relative, steps, result, t_f, t_l = outs
+        out = (ts_[0], leader[0], relative, jnp.max(steps), _worst_result(result), t_f,
+               jnp.min(t_l))
+    ts_out, leader, relative, steps, result, t_f_step, t_l_step = out
+    relative = unsplit(tuple(r[:, :n] for r in relative))
+    t_f, t_l = surface_times(ts_out, leader, relative, body.radius)
+    surface = jnp.minimum(t_f, t_f_step[:n]), jnp.minimum(t_l, t_l_step)
+    return ts_out, leader, relative, steps, result, surface
 
 
 def _first_below(ts, radius_t, body_radius):
@@ -268,6 +358,7 @@ def propagate(
     dt0: float | None = UNSET,
     step_to_outputs: bool = UNSET,
     disturbance=None,
+    devices=None,
 ) -> Trajectory:
     """Propagate a J2 leader and its followers.
 
@@ -298,7 +389,11 @@ def propagate(
     - `atol`: floor on each follower's per-step position error, km, >= 0 (default
       1e-12; velocities use the same times the mean motion); 0 only if no follower
       starts at the leader.
-    - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
+    - `solver`: None (default): the formation solver, Dormand-Prince 8(7) with the
+      tableau, error estimate and step control of `diffrax.Dopri8`, written out for a
+      leader and many followers (followers in chunks of ~2,000 with their own step
+      sizes, shared between devices; see `devices`). Or any diffrax solver, e.g.
+      `diffrax.Dopri8()` for diffrax's generic implementation, solved in one piece.
     - `max_steps`: a positive integer (default 1,000,000); the solve fails (see
       `throw`) if it needs more steps.
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
@@ -374,7 +469,7 @@ def propagate(
         x if x.dtype == dtype and getattr(x, "weak_type", True) is False else x.astype(dtype)
         for x in (leader0, rel, ts)
     )
-    solver = options.diffrax_solver()
+    solver = options.solver
     if disturbance is not None:
         if model != "nonlinear":
             raise ValueError(f"disturbance is supported with model='nonlinear' only, got {model!r}")
@@ -385,18 +480,19 @@ def propagate(
     with _forward_mode_hint(adjoint):
         if model == "linear":
             ts_out, leader, stm, num_steps, result = _solve_stm(
-                leader0, ts, body, rtol, solver, max_steps, adjoint_, throw, meter, dt0,
-                bool(step_to_outputs),
+                leader0, ts, body, rtol, solver or diffrax.Dopri8(), max_steps, adjoint_, throw,
+                meter, dt0, bool(step_to_outputs),
             )
             relative = _apply_stm(stm, rel)
             t_f, t_l = _surface_times(ts_out, leader, relative, body.radius)
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
+            shards = _shard_devices(devices, rel.shape[0], host_checked)
             with _in_graph_checks_off(host_checked):
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
                     leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_,
                     throw and not host_checked, meter, dt0, bool(step_to_outputs),
-                    disturbance, host_checked,
+                    disturbance, host_checked, shards, _solver.CHUNK,
                 )
             if throw and host_checked and result != diffrax.RESULTS.successful:
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
@@ -406,6 +502,27 @@ def propagate(
     if throw:
         traj = _raise_if_below_surface(traj, body)
     return traj
+
+
+# Below this many followers per device, splitting costs more than it saves.
+MIN_FOLLOWERS_PER_DEVICE = 512
+
+
+def _shard_devices(devices, n, host_checked):
+    """The devices (a tuple, static for jit) to split `n` followers over, or None."""
+    if devices is None:
+        local = jax.local_devices()
+        if not host_checked or len(local) < 2 or n < 2 * MIN_FOLLOWERS_PER_DEVICE:
+            return None
+        devices = local
+    devices = tuple(devices)
+    if not devices or not all(isinstance(d, jax.Device) for d in devices):
+        raise ValueError(f"devices must be a non-empty sequence of jax devices, got {devices!r}")
+    if len(set(devices)) != len(devices):
+        raise ValueError(f"devices must not repeat a device, got {devices!r}")
+    if len(devices) == 1 or n < len(devices):
+        return None
+    return devices
 
 
 def _all_concrete(*trees) -> bool:
