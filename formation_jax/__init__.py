@@ -138,6 +138,7 @@ if TYPE_CHECKING:
     from ._sensitivity import state_transition_tensors as state_transition_tensors
     from ._sensitivity import stm as stm
     from ._sensitivity import trajectory_value_and_grad as trajectory_value_and_grad
+    from ._solver import FormationDopri8 as FormationDopri8
     from ._solver import SolverOptions as SolverOptions
     from ._validate import LowPrecisionWarning as LowPrecisionWarning
 

@@ -486,7 +486,8 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
             *ks,
         )
         if self.dense:
-            dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda *k: jnp.stack(k), *ks))
+            # Dopri8's interpolant takes the stage increments dt * f_i.
+            dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda *k: dt * jnp.stack(k), *ks))
         else:
             dense_info = dict(y0=y0, y1=y1)
         return y1, y_error, dense_info, ks[-1], diffrax.RESULTS.successful
@@ -501,12 +502,15 @@ def chunk_layout(n: int, chunk: int = CHUNK, parts: int = 1) -> tuple[int, int]:
 
 
 def _pad(rel, total):
-    """Pad the (N,) arrays to `total` with copies of the last follower: a copy has the
-    same dynamics and so does not change its chunk's step sizes."""
+    """Pad the (N, ...) arrays to `total` along their first axis with copies of the last
+    follower: a copy has the same dynamics and so does not change its chunk's step
+    sizes."""
     n = rel[0].shape[0]
     if total == n:
         return rel
-    return tuple(jnp.concatenate([r, jnp.broadcast_to(r[-1:], (total - n,))]) for r in rel)
+    return tuple(
+        jnp.concatenate([r, jnp.broadcast_to(r[-1:], (total - n, *r.shape[1:]))]) for r in rel
+    )
 
 
 def _worst_result(results):
