@@ -116,7 +116,7 @@ class _FormationNorm(eqx.Module):
     def at_state(self, y0: FormationState, y1: FormationState) -> "_FormationNorm":
         # One square root per follower: the larger squared separation of the step's ends.
         # Scales only choose step sizes, so no derivative flows through them.
-        y0, y1 = jax.lax.stop_gradient((y0, y1))
+        y0, y1 = jax.lax.stop_gradient((_primal(y0), _primal(y1)))
         sep2 = jnp.maximum(jnp.sum(y0.relative[:3] ** 2, axis=0),
                            jnp.sum(y1.relative[:3] ** 2, axis=0))
         sep = jnp.maximum(self.initial_separation, jnp.sqrt(sep2) / _FOLLOWER_GROWTH)
@@ -125,6 +125,7 @@ class _FormationNorm(eqx.Module):
         )
 
     def __call__(self, err: FormationState):
+        err = _primal(err)
         leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
         # Followers are (6, N) inside the solve.
         inv = 1 / self.position_scale
@@ -133,6 +134,15 @@ class _FormationNorm(eqx.Module):
         vel2 = jnp.sum(err.relative[3:] ** 2, axis=0) * inv_v**2
         followers = jnp.sqrt((pos2 + vel2) / 6)
         return jnp.maximum(leader, jnp.max(followers, initial=0.0))
+
+
+def _primal(y):
+    """The formation state of a solve's state: `y` itself, or, in the backward solve of
+    `diffrax.BacksolveAdjoint`, the first entry of its augmented state (y, adjoint of y,
+    adjoints of the parameters). Steps there are sized on the re-solved formation alone,
+    as in the forward solve: the adjoint obeys the linearized equations, with the same
+    time scales, and has no natural error scale of its own."""
+    return y if isinstance(y, FormationState) else y[0]
 
 
 def leader_error_scale(leader0, rtol):
@@ -174,7 +184,7 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         t1, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
         if self.body_radius is None:
             return t1, state
-        never = jnp.full(y0.relative.shape[-1:], jnp.inf, dtype=jnp.result_type(t0))
+        never = jnp.full(_primal(y0).relative.shape[-1:], jnp.inf, dtype=jnp.result_type(t0))
         return t1, (state, never, never[0] if never.size else jnp.asarray(jnp.inf))
 
     def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
@@ -190,7 +200,8 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         keep, next_t0, next_t1, jump, inner, result = controller.adapt_step_size(
             t0, t1, y0, y1_candidate, args, y_error, error_order, inner
         )
-        r_l, rel = y1_candidate.leader[0], y1_candidate.relative  # relative is (6, N)
+        y1 = _primal(y1_candidate)
+        r_l, rel = y1.leader[0], y1.relative  # relative is (6, N)
         r_f = jnp.sqrt((r_l + rel[0]) ** 2 + rel[1] ** 2 + rel[2] ** 2)
         t_f = jnp.where(keep & (r_f <= self.body_radius) & jnp.isinf(t_f), t1, t_f)
         t_l = jnp.where(keep & (r_l <= self.body_radius) & jnp.isinf(t_l), t1, t_l)
@@ -252,18 +263,21 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
                      host_checked=False):
     del host_checked  # static: keeps the callback-free trace apart in jit's cache
     sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
-    norm = _FormationNorm(
+    # The error scales only choose step sizes: no derivative flows through them (and
+    # diffrax.BacksolveAdjoint takes the controller as a non-differentiable argument).
+    norm = jax.lax.stop_gradient(_FormationNorm(
         leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
         leader_mean_motion(leader0, body), sep0,
-    )
+    ))
     field, args, jumps = functools.partial(formation_field, follower_axis=1), body, None
     if disturbance is not None:
         field = functools.partial(disturbed_formation_field, follower_axis=1)
         args = (body, disturbance)
         jumps = disturbance.jump_times()
         # Steps end on the jumps of piecewise-constant thrust.
-        jumps = None if jumps is None else jumps.astype(ts.dtype)
-    controller = step_controller(norm, ts, step_to_outputs, jumps, body.radius)
+        jumps = None if jumps is None else jax.lax.stop_gradient(jumps.astype(ts.dtype))
+    controller = step_controller(norm, ts, step_to_outputs, jumps,
+                                 jax.lax.stop_gradient(body.radius))
     # Followers are stored (6, N) inside the solve: each state component is then
     # contiguous, which XLA vectorizes better (~1.4x faster at N = 10,000).
     sol = diffrax.diffeqsolve(
