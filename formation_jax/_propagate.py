@@ -245,9 +245,11 @@ def _position_scale(sep, rtol, atol):
     return rtol * sep + atol
 
 
-def _adjoint(adjoint):
+def _adjoint(adjoint, checkpoints=None):
+    """The diffrax adjoint for `adjoint=`; "reverse" stores `checkpoints` solver states
+    (None: diffrax's own count, sqrt(2 max_steps); see `reverse_checkpoints`)."""
     if adjoint == "reverse":
-        return diffrax.RecursiveCheckpointAdjoint()
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
     if adjoint == "forward":
         return diffrax.ForwardMode()
     if isinstance(adjoint, diffrax.AbstractAdjoint):
@@ -255,6 +257,39 @@ def _adjoint(adjoint):
     raise ValueError(
         f"adjoint must be 'reverse', 'forward' or a diffrax.AbstractAdjoint, got {adjoint!r}"
     )
+
+
+def reverse_checkpoints(ts, leader0, rtol, body: Body = EARTH) -> int:
+    """Number of solver states the default reverse mode stores (checkpointing).
+
+    Each stored state (the formation, the solver's last stage and the controller's
+    state, ~13 N floats) costs about a twentieth of the forward solve's memory at T = 11
+    outputs (~(184 + 6 T) N floats: stages, outputs, loop state), and the backward pass
+    needs about 0.7x the forward's on top (XLA's memory analysis at N = 1,000; see
+    benchmarks/bench_gradients.py). `16 + T // 3` states keep the gradient within ~3x
+    the forward's memory at any N and T; diffrax's own count, sqrt(2 max_steps) = 1414,
+    cost ~100x. Fewer states than steps cost recomputation, about one more sweep of the
+    forward per level of the binomial schedule (C(c + r, r) >= steps: two levels for 19
+    states and 125 steps). Where `ts` and `leader0` are concrete, the count is lowered to
+    the steps expected (Dopri8 takes ~1.25 rtol^(-1/8) steps per orbit in LEO; 1.5x
+    that, plus one step per output), so short solves store no unused states; a traced
+    `leader0` counts orbits at the period of a circular orbit at the body's surface.
+    """
+    cap = 16 + int(np.shape(ts)[0]) // 3
+    if not _all_concrete(ts, body):
+        return cap
+    ts = np.asarray(ts, dtype=float)
+    if _all_concrete(leader0):
+        period = 2 * np.pi / float(leader_mean_motion(np.asarray(leader0, float), body))
+    else:
+        # Under a user's grad or jit: no orbit with its perigee above the surface is
+        # faster than the circular one at the surface, so this bounds the orbits.
+        period = 2 * np.pi * np.sqrt(float(body.radius) ** 3 / float(body.mu))
+    if not (np.isfinite(period) and period > 0):
+        return cap
+    orbits = (ts[-1] - ts[0]) / period
+    expected = 1.5 * orbits * 1.25 * float(rtol) ** (-1 / 8) + ts.shape[0]
+    return int(min(cap, np.ceil(expected)))
 
 
 @eqx.filter_jit
@@ -460,7 +495,9 @@ def propagate(
     - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
     - `max_steps`: a positive integer; the solve fails (see `throw`) if it needs more
       steps.
-    - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
+    - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`; checkpointed, storing
+      `16 + T // 3` solver states, fewer for short solves: memory within ~3x the
+      forward's; `diffrax.RecursiveCheckpointAdjoint(checkpoints=...)` chooses),
       `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`.
       `jax.jacfwd` at the default raises a `TypeError` saying to pass
       `adjoint="forward"`.
@@ -547,6 +584,8 @@ def propagate(
             relative = _apply_stm(stm, rel)
             t_f, t_l = _surface_times(ts_out, leader, relative, body.radius)
         else:
+            if adjoint == "reverse":
+                adjoint_ = _adjoint(adjoint, reverse_checkpoints(ts, leader0, rtol, body))
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             with _in_graph_checks_off(host_checked):
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(

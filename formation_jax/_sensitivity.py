@@ -28,6 +28,7 @@ from ._propagate import (
     check_relative,
     check_times,
     propagate,
+    reverse_checkpoints,
 )
 from ._validate import require
 
@@ -284,10 +285,11 @@ def trajectory_value_and_grad(
 
     Memory is bounded by checkpointing (`diffrax.RecursiveCheckpointAdjoint`): the
     backward pass stores `checkpoints` solver states and recomputes the steps between
-    them, so memory does not grow with the horizon. `checkpoints=None` lets diffrax
-    size the store from `max_steps` (about sqrt(2 max_steps), 1414 for the default):
-    least recomputation, a few MiB. A small number, e.g. 16, keeps memory within ~1.5x
-    the forward solve's at about twice the forward's time (benchmarks/bench_sensitivity).
+    them, so memory does not grow with the horizon. `checkpoints=None` stores
+    `propagate`'s default count, `16 + T // 3` states or the steps expected for short
+    solves (`reverse_checkpoints`): memory within ~3x the forward solve's at any number
+    of followers (benchmarks/bench_gradients.py). More states recompute less; diffrax's
+    own count, sqrt(2 max_steps) = 1414, stores ~100x the forward's memory.
 
     **Returns:** `(value, (d_leader0 (6,), d_rel0 (N, 6) or (6,), d_body))`, where
     `d_body` is a `Body` of derivatives with respect to mu, radius and J2.
@@ -297,7 +299,9 @@ def trajectory_value_and_grad(
         require(checkpoints, checkpoints < 1, "checkpoints must be a positive integer",
                 shown=checkpoints)
     options = _solver_options(rtol, atol, solver, max_steps, dt0)
-    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
+    if checkpoints is None:
+        checkpoints = reverse_checkpoints(ts, leader0, rtol, body)
+    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=int(checkpoints))
     value, (g_leader, g_rel, g_body) = _value_and_grad(
         cost, leader0, rel, ts, body, options, adjoint, single
     )
