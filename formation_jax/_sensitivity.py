@@ -8,8 +8,12 @@ Followers are independent given the leader, so d rel_j(t) / d rel_i(0) = 0 for i
 A single tangent that moves *every* follower by the same offset therefore gives, for each
 follower j, its own column d rel_j(t) / d rel_j(0) e_k: six tangents give all N
 matrices, instead of the 6N of a full Jacobian.
+
+`stm` integrates those tangents as variational equations alongside the formation, in
+one solve whose steps are controlled on the formation alone (see `_variational_field`).
 """
 
+import functools
 from collections.abc import Callable
 
 import diffrax
@@ -19,18 +23,33 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._dynamics import FormationState, disturbed_formation_field, formation_field
+from ._elements import leader_mean_motion
 from ._frames import check_leader
 from ._propagate import (
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,
     DEFAULT_RTOL,
     Trajectory,
+    _FormationNorm,
+    _position_scale,
+    _raise_if_below_surface,
     check_relative,
     check_times,
+    leader_error_scale,
     propagate,
     reverse_checkpoints,
+    step_controller,
+    surface_times,
 )
-from ._validate import require
+from ._validate import (
+    check_atol,
+    check_dt0,
+    check_max_steps,
+    check_rtol,
+    floor_tolerances,
+    require,
+)
 
 
 class StateTransition(eqx.Module):
@@ -103,21 +122,95 @@ def _forward(leader0, rel0, ts, body, options):
     return traj.leader, traj.relative
 
 
+def _variational_field(field):
+    """Vector field of (formation, follower columns, leader columns).
+
+    The follower columns `(6, 6, N)` (column, component, follower) are tangents of the
+    followers' states alone: the leader does not depend on them, so they move through
+    the followers' equations with the leader held fixed. The leader columns, a
+    `FormationState` of `(6, 6)` and `(6, 6, N)`, move the leader and, through it, every
+    follower. Both obey the linearized equations, evaluated here with `jax.jvp` of the
+    formation's own field.
+
+    Why not forward-mode AD through the solver (`jax.jacfwd` of `propagate`): the same
+    columns cost 25x the forward solve at N = 2,000 instead of ~13x, measured
+    (benchmarks/bench_gradients.py); a single tangent alone cost 10x, because XLA:CPU
+    fuses the primal stages into each tangent kernel and recomputes them there, while
+    this field is one primal evaluation per stage like the forward's. Since an explicit
+    Runge-Kutta step of the variational system is the derivative of the same step of
+    the formation, and the steps are the forward's (controlled on the formation alone,
+    step sizes not differentiated, as in diffrax), the matrices are still the exact
+    derivatives of the discrete solution, to rounding.
+    """
+
+    def vector_field(t, y, args):
+        state, rel_cols, lead_cols = y
+
+        def f(s):
+            return field(t, s, args)
+
+        def f_rel(rel):
+            return f(FormationState(state.leader, rel)).relative
+
+        d_rel = jax.vmap(lambda v: jax.jvp(f_rel, (state.relative,), (v,))[1])(rel_cols)
+        d_lead = None
+        if lead_cols is not None:
+            d_lead = jax.vmap(lambda v: jax.jvp(f, (state,), (v,))[1])(lead_cols)
+        return f(state), d_rel, d_lead
+
+    return vector_field
+
+
 @eqx.filter_jit
 def _stm(leader0, rel0, ts, body, options, wrt_leader):
-    def f(z):
-        d_leader = z[:6] if wrt_leader else 0.0
-        # One offset for every follower: see the module docstring.
-        out = _forward(leader0 + d_leader, rel0 + z[-6:], ts, body, options)
-        return out, out
-
-    m = 12 if wrt_leader else 6
-    (jac_leader, jac_rel), (leader, rel) = jax.jacfwd(f, has_aux=True)(
-        jnp.zeros(m, leader0.dtype)
+    """The formation and its state-transition columns in one solve. Followers (6, N)
+    inside, as in `propagate`."""
+    rtol, atol, disturbance = options["rtol"], options["atol"], options.get("disturbance")
+    solver = options["solver"] or diffrax.Dopri8()
+    sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
+    # The same error control as propagate's, on the formation alone (the norm takes the
+    # first entry of a tuple state): the same steps as the forward solve.
+    norm = jax.lax.stop_gradient(_FormationNorm(
+        leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
+        leader_mean_motion(leader0, body), sep0,
+    ))
+    field, args, jumps = functools.partial(formation_field, follower_axis=1), body, None
+    if disturbance is not None:
+        field = functools.partial(disturbed_formation_field, follower_axis=1)
+        args = (body, disturbance)
+        jumps = disturbance.jump_times()
+        jumps = None if jumps is None else jax.lax.stop_gradient(jumps.astype(ts.dtype))
+    controller = step_controller(norm, ts, True, jumps, jax.lax.stop_gradient(body.radius))
+    n, dtype = rel0.shape[0], rel0.dtype
+    eye = jnp.eye(6, dtype=dtype)
+    rel_cols = jnp.broadcast_to(eye[:, :, None], (6, 6, n))
+    lead_cols = FormationState(eye, jnp.zeros((6, 6, n), dtype)) if wrt_leader else None
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_variational_field(field)),
+        solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=options["dt0"],
+        y0=(FormationState(leader0, rel0.T), rel_cols, lead_cols),
+        args=args,
+        saveat=diffrax.SaveAt(ts=ts, controller_state=True),
+        stepsize_controller=controller,
+        max_steps=options["max_steps"],
     )
+    state, rel_cols, lead_cols = sol.ys
+    relative = jnp.swapaxes(state.relative, -1, -2)
+    # (T, column, component, N) -> (T, N, component, column)
+    rel_rel = jnp.transpose(rel_cols, (0, 3, 2, 1))
+    t_f, t_l = surface_times(sol.ts, state.leader, relative, body.radius)
+    cstate = sol.controller_state
+    _, t_f_step, t_l_step = getattr(cstate, "inner_state", cstate)
+    surface = jnp.minimum(t_f, t_f_step), jnp.minimum(t_l, t_l_step)
+    rel_leader = leader_leader = None
     if wrt_leader:
-        return leader, rel, jac_rel[..., 6:], jac_rel[..., :6], jac_leader[..., :6]
-    return leader, rel, jac_rel, None, None
+        rel_leader = jnp.transpose(lead_cols.relative, (0, 3, 2, 1))
+        leader_leader = jnp.swapaxes(lead_cols.leader, -1, -2)
+    return (state.leader, relative, rel_rel, rel_leader, leader_leader, surface,
+            sol.stats["num_accepted_steps"], sol.result)
 
 
 def stm(
@@ -136,11 +229,13 @@ def stm(
 ) -> StateTransition:
     """State-transition matrices of the nonlinear J2 formation, for every follower at once.
 
-    Forward-mode AD through the solver (`propagate(..., adjoint="forward")`): the
+    The variational equations are integrated with the formation, in one solve taking
+    the forward's steps (`propagate`'s error control, on the formation alone): the
     matrices are the exact derivatives of the discrete solution, so they agree with
     reverse mode to rounding and with finite differences to the solver's tolerance.
-    One solve carries 6 tangents (12 with `wrt_leader`), whatever the number of
-    followers.
+    One solve carries 6 tangent columns (12 with `wrt_leader`), whatever the number of
+    followers: ~13x the forward solve's time at N = 2,000 (25x with the leader
+    columns; benchmarks/bench_gradients.py).
 
     **Arguments:** as `propagate`: `leader0` `(6,)`, `rel0` `(N, 6)` or `(6,)`, `ts`
     `(T,)` s, `body`, `disturbance`, and the solver options. `wrt_leader=False` skips
@@ -149,14 +244,22 @@ def stm(
     **Returns:** a `StateTransition` with `rel_rel` `(T, N, 6, 6)`, `rel_leader`
     `(T, N, 6, 6)` and `leader_leader` `(T, 6, 6)`.
     """
+    rtol, atol = check_rtol(rtol), check_atol(atol)
+    max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)
+    rtol, atol = floor_tolerances(leader0.dtype, rtol, atol)
     options = _solver_options(rtol, atol, solver, max_steps, dt0)
     if disturbance is not None:
         from ._disturbance import check_disturbance
 
-        span = (float(ts[0]), float(ts[-1]))
+        traced = isinstance(ts, jax.core.Tracer)
+        span = None if traced else (float(ts[0]), float(ts[-1]))
         options["disturbance"] = check_disturbance(disturbance, rel.shape[0], span)
-    leader, relative, rr, rl, ll = _stm(leader0, rel, ts, body, options, bool(wrt_leader))
+    leader, relative, rr, rl, ll, (t_f, t_l), num_steps, result = _stm(
+        leader0, rel, ts, body, options, bool(wrt_leader)
+    )
+    # Surface crossings raise as in propagate (the solve itself raises on failure).
+    _raise_if_below_surface(Trajectory(ts, leader, relative, num_steps, result, t_f, t_l), body)
     if single:
         relative, rr = relative[:, 0], rr[:, 0]
         rl = None if rl is None else rl[:, 0]
