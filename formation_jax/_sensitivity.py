@@ -161,8 +161,41 @@ def _variational_field(field):
     return vector_field
 
 
+# Followers per solve of `_stm`: each chunk of followers (with the leader) is solved on
+# its own, one after another, so the solve's stage buffers (13 stages of 7 or 13 copies
+# of the state) stay in cache: 2,000 followers in one solve cost 15x the forward, in
+# chunks of 128 ~9x (benchmarks/bench_gradients.py; halved with the leader's columns).
+# A chunk's steps are controlled on its own followers, so each still meets the tolerance.
+_STM_CHUNK = 128
+
+
 @eqx.filter_jit
 def _stm(leader0, rel0, ts, body, options, wrt_leader):
+    n, size = rel0.shape[0], _STM_CHUNK // 2 if wrt_leader else _STM_CHUNK
+    if n <= size or options.get("disturbance") is not None:
+        # (Per-follower disturbance parameters would need chunking alongside.)
+        return _stm_solve(leader0, rel0, ts, body, options, wrt_leader)
+    chunks = -(-n // size)
+    # Padded with copies of the last follower, which leave the others' steps unchanged
+    # (a chunk's steps follow its worst follower).
+    pad = jnp.broadcast_to(rel0[-1], (chunks * size - n, 6))
+    parts = jnp.concatenate([rel0, pad]).reshape(chunks, size, 6)
+    out = jax.lax.map(lambda r: _stm_solve(leader0, r, ts, body, options, wrt_leader), parts)
+    leader, relative, rr, rl, ll, (t_f, t_l), num_steps, result = out
+
+    def followers(x):  # (chunks, T, chunk, ...) -> (T, n, ...)
+        x = jnp.moveaxis(x, 0, 1)
+        return x.reshape(x.shape[0], -1, *x.shape[3:])[:, :n]
+
+    rl = None if rl is None else followers(rl)
+    ll = None if ll is None else ll[0]
+    # Every chunk carries the same leader; its steps differ, so take the first's.
+    return (leader[0], followers(relative), followers(rr), rl, ll,
+            (t_f.reshape(-1)[:n], jnp.min(t_l)), jnp.max(num_steps),
+            jax.tree.map(lambda x: x[0], result))
+
+
+def _stm_solve(leader0, rel0, ts, body, options, wrt_leader):
     """The formation and its state-transition columns in one solve. Followers (6, N)
     inside, as in `propagate`."""
     rtol, atol, disturbance = options["rtol"], options["atol"], options.get("disturbance")
@@ -234,8 +267,10 @@ def stm(
     matrices are the exact derivatives of the discrete solution, so they agree with
     reverse mode to rounding and with finite differences to the solver's tolerance.
     One solve carries 6 tangent columns (12 with `wrt_leader`), whatever the number of
-    followers: ~13x the forward solve's time at N = 2,000 (25x with the leader
-    columns; benchmarks/bench_gradients.py).
+    followers. Followers are solved in chunks of 128 (64 with `wrt_leader`), one after
+    another, each with its own steps (controlled on its followers), which keeps the
+    solve in cache: ~9x the forward solve's time at N = 2,000 without the leader's
+    columns (benchmarks/bench_gradients.py). `leader` is the first chunk's.
 
     **Arguments:** as `propagate`: `leader0` `(6,)`, `rel0` `(N, 6)` or `(6,)`, `ts`
     `(T,)` s, `body`, `disturbance`, and the solver options. `wrt_leader=False` skips

@@ -1,6 +1,6 @@
-"""Gradients through `propagate` with other adjoints (issue 12, item 4): BacksolveAdjoint
-and the checkpoint count of the default reverse mode, checked against central finite
-differences of `propagate` and against the default adjoint."""
+"""Gradients at scale (issue 12, item 4): BacksolveAdjoint and the default reverse
+mode's checkpoint count, against central finite differences of `propagate` and against
+the default adjoint; the variational `stm` against forward-mode AD through the solver."""
 
 import diffrax
 import jax
@@ -72,3 +72,72 @@ def test_backsolve_matches_default_adjoint(backsolve_grad):
     default = jax.grad(_cost, argnums=(0, 1, 2))(LEADER0, REL0, _body())
     for a, b in zip(jax.tree.leaves(backsolve_grad), jax.tree.leaves(default), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-8 * np.abs(b).max())
+
+
+def test_default_checkpoints_do_not_change_the_gradient():
+    # The default stores 16 + T // 3 states (reverse_checkpoints); two force recomputation
+    # at every level of the schedule. Same discrete derivative, to rounding.
+    default = jax.grad(_cost, argnums=(0, 1))(LEADER0, REL0, _body())
+    few = jax.grad(_cost, argnums=(0, 1))(LEADER0, REL0, _body(),
+                                         diffrax.RecursiveCheckpointAdjoint(checkpoints=2))
+    for a, b in zip(default, few, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+
+
+def test_checkpoint_count_follows_outputs_and_span():
+    from formation_jax._propagate import reverse_checkpoints
+
+    long = np.linspace(0.0, 10 * PERIOD, 11)
+    assert reverse_checkpoints(long, LEADER0, 1e-8) == 16 + 11 // 3
+    assert reverse_checkpoints(np.linspace(0.0, 100 * PERIOD, 301), LEADER0, 1e-8) == 116
+    # A tenth of an orbit at rtol 1e-8 takes ~2 steps: no unused states.
+    short = np.linspace(0.0, 0.1 * PERIOD, 3)
+    assert reverse_checkpoints(short, LEADER0, 1e-8) <= 6
+    # A traced leader counts orbits at the surface period: never fewer states.
+    traced = jax.jit(lambda lead: jnp.asarray(reverse_checkpoints(short, lead, 1e-8)))(LEADER0)
+    assert reverse_checkpoints(short, LEADER0, 1e-8) <= int(traced) <= 16 + 3 // 3
+
+
+@pytest.mark.parametrize("wrt_leader", [False, True])
+def test_stm_equals_forward_mode_through_the_solver(wrt_leader):
+    # The variational solve takes the forward's steps, so its matrices are the derivative
+    # of the same discrete solution that jacfwd through propagate(adjoint="forward")
+    # differentiates: equal to rounding, not merely to the tolerance.
+    def f(z):
+        d_leader = z[:6] if wrt_leader else 0.0
+        tr = fj.propagate(LEADER0 + d_leader, REL0 + z[-6:], TS, body=_body(), adjoint="forward")
+        return tr.leader, tr.relative
+
+    m = 12 if wrt_leader else 6
+    jac_leader, jac_rel = jax.jacfwd(f)(jnp.zeros(m))
+    st = fj.stm(LEADER0, REL0, TS, body=_body(), wrt_leader=wrt_leader)
+
+    def close(a, b):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-11 * np.abs(b).max())
+
+    close(st.rel_rel, jac_rel[..., -6:])
+    if wrt_leader:
+        close(st.rel_leader, jac_rel[..., :6])
+        # Per column: the leader's columns span 1e-4 (h) to 1e4 (angles) in scale.
+        for k in range(6):
+            close(st.leader_leader[..., k], jac_leader[..., k])
+
+
+@pytest.mark.parametrize("wrt_leader", [False, True])
+def test_stm_in_chunks_of_followers(monkeypatch, wrt_leader):
+    # Chunks of two (one with the leader's columns) for three followers: each chunk is
+    # solved with its own steps, the last padded. Same matrices to the tolerance, each
+    # follower's own, and the nominal states of propagate.
+    import formation_jax._sensitivity as sens
+
+    whole = fj.stm(LEADER0, REL0, TS, body=_body(), wrt_leader=wrt_leader)
+    monkeypatch.setattr(sens, "_STM_CHUNK", 2)
+    chunked = fj.stm(LEADER0, REL0, TS, body=_body(), wrt_leader=wrt_leader)
+    fields = ("relative", "rel_rel") + (("rel_leader", "leader_leader") if wrt_leader else ())
+    for name in fields:
+        a, b = np.asarray(getattr(chunked, name)), np.asarray(getattr(whole, name))
+        assert a.shape == b.shape, name
+        scale = np.max(np.abs(b), axis=tuple(range(b.ndim - 1)), keepdims=True)
+        assert np.max(np.abs(a - b) / np.maximum(scale, 1e-300)) < 1e-8, name
+    nominal = fj.propagate(LEADER0, REL0, TS, body=_body()).relative
+    np.testing.assert_allclose(chunked.relative, nominal, rtol=0, atol=1e-9)
