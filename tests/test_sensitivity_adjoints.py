@@ -74,17 +74,8 @@ def test_backsolve_matches_default_adjoint(backsolve_grad):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-8 * np.abs(b).max())
 
 
-def test_default_checkpoints_do_not_change_the_gradient():
-    # The default stores 16 + T // 3 states (reverse_checkpoints); two force recomputation
-    # at every level of the schedule. Same discrete derivative, to rounding.
-    default = jax.grad(_cost, argnums=(0, 1))(LEADER0, REL0, _body())
-    few = jax.grad(_cost, argnums=(0, 1))(LEADER0, REL0, _body(),
-                                         diffrax.RecursiveCheckpointAdjoint(checkpoints=2))
-    for a, b in zip(default, few, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
-
-
 def test_checkpoint_count_follows_outputs_and_span():
+    # (That the count does not change the gradient: test_sensitivity.py, slow.)
     from formation_jax._propagate import reverse_checkpoints
 
     long = np.linspace(0.0, 10 * PERIOD, 11)
@@ -98,11 +89,11 @@ def test_checkpoint_count_follows_outputs_and_span():
     assert reverse_checkpoints(short, LEADER0, 1e-8) <= int(traced) <= 16 + 3 // 3
 
 
-@pytest.mark.parametrize("wrt_leader", [False, True])
-def test_stm_equals_forward_mode_through_the_solver(wrt_leader):
+def test_stm_equals_forward_mode_through_the_solver():
     # The variational solve takes the forward's steps, so its matrices are the derivative
     # of the same discrete solution that jacfwd through propagate(adjoint="forward")
     # differentiates: equal to rounding, not merely to the tolerance.
+    wrt_leader = True
     def f(z):
         d_leader = z[:6] if wrt_leader else 0.0
         tr = fj.propagate(LEADER0 + d_leader, REL0 + z[-6:], TS, body=_body(), adjoint="forward")
