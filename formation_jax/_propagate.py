@@ -498,7 +498,10 @@ def propagate(
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`; checkpointed, storing
       `16 + T // 3` solver states, fewer for short solves: memory within ~3x the
       forward's; `diffrax.RecursiveCheckpointAdjoint(checkpoints=...)` chooses),
-      `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`.
+      `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`, e.g.
+      `diffrax.BacksolveAdjoint()` (nonlinear model: the least memory, ~1.5x the
+      forward's; the continuous adjoint, equal to the default's gradient to about the
+      tolerance).
       `jax.jacfwd` at the default raises a `TypeError` saying to pass
       `adjoint="forward"`.
     - `throw`: raise if the solve fails or a satellite goes below the body's surface at
