@@ -49,6 +49,7 @@ from ._validate import (
     check_rtol,
     floor_tolerances,
     require,
+    warn_if_low_precision,
 )
 
 
@@ -281,6 +282,8 @@ def stm(
     """
     rtol, atol = check_rtol(rtol), check_atol(atol)
     max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
+    warn_if_low_precision(jnp.asarray(leader0), "leader0")
+    warn_if_low_precision(jnp.asarray(rel0), "rel0")
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)
     rtol, atol = floor_tolerances(leader0.dtype, rtol, atol)
     options = _solver_options(rtol, atol, solver, max_steps, dt0)
