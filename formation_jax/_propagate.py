@@ -42,6 +42,7 @@ from ._solver import (  # noqa: F401
     chunk_layout,
     leader_error_scale,
     reject_accuracy,
+    reverse_checkpoints,
     solve_chunked,
     solver_options,
     split,
@@ -129,10 +130,12 @@ def _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint,
     surface times (n,) and the leader's)."""
     split_layout = isinstance(solver, FormationDopri8)
     sep0 = jnp.sqrt(rel[0] ** 2 + rel[1] ** 2 + rel[2] ** 2)
-    norm = _FormationNorm(
+    # The error scales only choose step sizes: no derivative flows through them (and
+    # diffrax.BacksolveAdjoint takes the controller as a non-differentiable argument).
+    norm = jax.lax.stop_gradient(_FormationNorm(
         leader_error_scale(leader0, rtol), _position_scale(sep0, rtol, atol), rtol, atol,
         leader_mean_motion(leader0, body), sep0,
-    )
+    ))
     if split_layout:
         field = split_formation_field
         if disturbance is not None:
@@ -146,8 +149,9 @@ def _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint,
         args = (body, disturbance)
         jumps = disturbance.jump_times()
         # Steps end on the jumps of piecewise-constant thrust.
-        jumps = None if jumps is None else jumps.astype(ts.dtype)
-    controller = step_controller(norm, ts, step_to_outputs, jumps, body.radius)
+        jumps = None if jumps is None else jax.lax.stop_gradient(jumps.astype(ts.dtype))
+    controller = step_controller(norm, ts, step_to_outputs, jumps,
+                                 jax.lax.stop_gradient(body.radius))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
         solver,
@@ -396,8 +400,13 @@ def propagate(
       `diffrax.Dopri8()` for diffrax's generic implementation, solved in one piece.
     - `max_steps`: a positive integer (default 1,000,000); the solve fails (see
       `throw`) if it needs more steps.
-    - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`, checkpointed),
-      `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`.
+    - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`; checkpointed, storing
+      `16 + T // 3` solver states, fewer for short solves: memory within ~3x the
+      forward's; `diffrax.RecursiveCheckpointAdjoint(checkpoints=...)` chooses),
+      `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`, e.g.
+      `diffrax.BacksolveAdjoint()` (nonlinear model: the least memory, ~1.5x the
+      forward's; the continuous adjoint, equal to the default's gradient to about the
+      tolerance).
       `jax.jacfwd` at the default raises a `TypeError` saying to pass
       `adjoint="forward"`.
     - `throw`: raise if the solve fails or a satellite goes below the body's surface at
@@ -486,6 +495,8 @@ def propagate(
             relative = _apply_stm(stm, rel)
             t_f, t_l = _surface_times(ts_out, leader, relative, body.radius)
         else:
+            if adjoint == "reverse":
+                adjoint_ = _adjoint(adjoint, reverse_checkpoints(ts, leader0, rtol, body))
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             shards = _shard_devices(devices, rel.shape[0], host_checked)
             with _in_graph_checks_off(host_checked):

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._body import EARTH, Body
 from ._dynamics import (
     FormationState,
     disturbed_follower_derivative,
@@ -45,6 +46,7 @@ from ._dynamics import (
     leader_derivative,
     leader_terms,
 )
+from ._elements import leader_mean_motion
 from ._validate import _number, check_atol, check_dt0, check_max_steps, check_rtol
 
 # Defaults chosen by tests/test_accuracy.py and docs in README ("Accuracy and cost"):
@@ -75,7 +77,7 @@ class _FormationNorm(eqx.Module):
     def at_state(self, y0: FormationState, y1: FormationState) -> "_FormationNorm":
         # One square root per follower: the larger squared separation of the step's ends.
         # Scales only choose step sizes, so no derivative flows through them.
-        y0, y1 = jax.lax.stop_gradient((y0, y1))
+        y0, y1 = jax.lax.stop_gradient((_primal(y0), _primal(y1)))
         sep2 = jnp.maximum(_sum3(y0.relative, 0), _sum3(y1.relative, 0))
         sep = jnp.maximum(self.initial_separation, jnp.sqrt(sep2) / _FOLLOWER_GROWTH)
         return eqx.tree_at(
@@ -83,6 +85,7 @@ class _FormationNorm(eqx.Module):
         )
 
     def __call__(self, err: FormationState):
+        err = _primal(err)
         leader = jnp.sqrt(jnp.mean((err.leader / self.leader_scale) ** 2))
         inv = 1 / self.position_scale
         inv_v = inv / self.mean_motion
@@ -90,6 +93,15 @@ class _FormationNorm(eqx.Module):
         vel2 = _sum3(err.relative, 3) * inv_v**2
         followers = jnp.sqrt((pos2 + vel2) / 6)
         return jnp.maximum(leader, jnp.max(followers, initial=0.0))
+
+
+def _primal(y):
+    """The formation state of a solve's state: `y` itself, or, in the backward solve of
+    `diffrax.BacksolveAdjoint`, the first entry of its augmented state (y, adjoint of y,
+    adjoints of the parameters). Steps there are sized on the re-solved formation alone,
+    as in the forward solve: the adjoint obeys the linearized equations, with the same
+    time scales, and has no natural error scale of its own."""
+    return y if isinstance(y, FormationState) else y[0]
 
 
 def _sum3(rel, k):
@@ -137,7 +149,7 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         t1, state = self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
         if self.body_radius is None:
             return t1, state
-        never = jnp.full(jnp.shape(y0.relative[0]), jnp.inf, dtype=jnp.result_type(t0))
+        never = jnp.full(jnp.shape(_primal(y0).relative[0]), jnp.inf, dtype=jnp.result_type(t0))
         return t1, (state, never, never[0] if never.size else jnp.asarray(jnp.inf))
 
     def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order,
@@ -153,7 +165,8 @@ class _CurrentStateScales(diffrax.AbstractAdaptiveStepSizeController):
         keep, next_t0, next_t1, jump, inner, result = controller.adapt_step_size(
             t0, t1, y0, y1_candidate, args, y_error, error_order, inner
         )
-        r_l, rel = y1_candidate.leader[0], y1_candidate.relative  # (6, N) or six (N,)
+        y1 = _primal(y1_candidate)
+        r_l, rel = y1.leader[0], y1.relative  # (6, N) or six (N,)
         r_f = jnp.sqrt((r_l + rel[0]) ** 2 + rel[1] ** 2 + rel[2] ** 2)
         t_f = jnp.where(keep & (r_f <= self.body_radius) & jnp.isinf(t_f), t1, t_f)
         t_l = jnp.where(keep & (r_l <= self.body_radius) & jnp.isinf(t_l), t1, t_l)
@@ -197,9 +210,11 @@ def _position_scale(sep, rtol, atol):
     return rtol * sep + atol
 
 
-def _adjoint(adjoint):
+def _adjoint(adjoint, checkpoints=None):
+    """The diffrax adjoint for `adjoint=`; "reverse" stores `checkpoints` solver states
+    (None: diffrax's own count, sqrt(2 max_steps); see `reverse_checkpoints`)."""
     if adjoint == "reverse":
-        return diffrax.RecursiveCheckpointAdjoint()
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
     if adjoint == "forward":
         return diffrax.ForwardMode()
     if isinstance(adjoint, diffrax.AbstractAdjoint):
@@ -207,6 +222,43 @@ def _adjoint(adjoint):
     raise ValueError(
         f"adjoint must be 'reverse', 'forward' or a diffrax.AbstractAdjoint, got {adjoint!r}"
     )
+
+
+def reverse_checkpoints(ts, leader0, rtol, body: Body = EARTH) -> int:
+    """Number of solver states the default reverse mode stores (checkpointing).
+
+    Each stored state (the formation, the solver's last stage and the controller's
+    state, ~13 N floats) costs about a twentieth of the forward solve's memory at T = 11
+    outputs (~(184 + 6 T) N floats: stages, outputs, loop state), and the backward pass
+    needs about 0.7x the forward's on top (XLA's memory analysis at N = 1,000; see
+    benchmarks/bench_gradients.py). `16 + T // 3` states keep the gradient within ~3x
+    the forward's memory at any N and T; diffrax's own count, sqrt(2 max_steps) = 1414,
+    cost ~100x. Fewer states than steps cost recomputation, about one more sweep of the
+    forward per level of the binomial schedule (C(c + r, r) >= steps: two levels for 19
+    states and 125 steps). Where `ts` and `leader0` are concrete, the count is lowered to
+    the steps expected (Dopri8 takes ~1.25 rtol^(-1/8) steps per orbit in LEO; 1.5x
+    that, plus one step per output), so short solves store no unused states; a traced
+    `leader0` counts orbits at the period of a circular orbit at the body's surface.
+    """
+    cap = 16 + int(np.shape(ts)[0]) // 3
+    if not _concrete(ts, body):
+        return cap
+    ts = np.asarray(ts, dtype=float)
+    if _concrete(leader0):
+        period = 2 * np.pi / float(leader_mean_motion(np.asarray(leader0, float), body))
+    else:
+        # Under a user's grad or jit: no orbit with its perigee above the surface is
+        # faster than the circular one at the surface, so this bounds the orbits.
+        period = 2 * np.pi * np.sqrt(float(body.radius) ** 3 / float(body.mu))
+    if not (np.isfinite(period) and period > 0):
+        return cap
+    orbits = (ts[-1] - ts[0]) / period
+    expected = 1.5 * orbits * 1.25 * float(rtol) ** (-1 / 8) + ts.shape[0]
+    return int(min(cap, np.ceil(expected)))
+
+
+def _concrete(*trees) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
 def _check_accuracy(accuracy, name: str = "accuracy"):
