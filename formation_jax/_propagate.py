@@ -190,8 +190,56 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
                      progress_meter, dt0, step_to_outputs, disturbance=None,
                      host_checked=False, devices=None, chunk_size=CHUNK):
     del host_checked  # static: keeps the callback-free trace apart in jit's cache
-    if solver is None:
-        solver = FormationDopri8(dense=not step_to_outputs)
+    inputs = (leader0, rel0, ts, body, disturbance, rtol, atol, dt0)
+
+    def solve(solver, devices, inputs):
+        leader0, rel0, ts, body, disturbance, rtol, atol, dt0 = inputs
+        return _solve_formation(leader0, rel0, ts, body, rtol, atol, solver, max_steps,
+                                adjoint, throw, progress_meter, dt0, step_to_outputs,
+                                disturbance, devices, chunk_size)
+
+    if solver is not None:
+        return solve(solver, devices, inputs)
+    fused = FormationDopri8(dense=not step_to_outputs)
+    generic = diffrax.Dopri8()
+    if isinstance(adjoint, diffrax.BacksolveAdjoint):
+        return solve(generic, None, inputs)
+    if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint):
+        # Reverse mode through the fused solver's checkpointed loop is wrong once it
+        # recomputes steps from checkpoints (fewer stored states than steps): measured,
+        # 24.8 instead of 41.1 (central differences, forward mode and diffrax's Dopri8
+        # all give 41.1) with 10 of 27 steps stored. Until that is understood the
+        # value comes from the fused solver and the derivative from diffrax's Dopri8,
+        # whose checkpointed reverse mode is exact for its own (equally accurate)
+        # solution.
+        return _value_and_other_gradient(
+            functools.partial(solve, fused, devices), functools.partial(solve, generic, None),
+            inputs,
+        )
+    return solve(fused, devices, inputs)
+
+
+def _value_and_other_gradient(value_fn, gradient_fn, inputs):
+    """`value_fn(inputs)`, differentiated in reverse mode as `gradient_fn` is."""
+    dynamic, static = eqx.partition(inputs, eqx.is_array)
+
+    @jax.custom_vjp
+    def f(dynamic):
+        return value_fn(eqx.combine(dynamic, static))
+
+    def f_fwd(dynamic):
+        return value_fn(eqx.combine(dynamic, static)), dynamic
+
+    def f_bwd(dynamic, cotangent):
+        _, vjp = jax.vjp(lambda d: gradient_fn(eqx.combine(d, static)), dynamic)
+        return vjp(cotangent)
+
+    f.defvjp(f_fwd, f_bwd)
+    return f(dynamic)
+
+
+def _solve_formation(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
+                     progress_meter, dt0, step_to_outputs, disturbance, devices, chunk_size):
     n = rel0.shape[0]
     parts = 1 if devices is None else len(devices)
     n_chunks, chunk = chunk_layout(n, chunk_size, parts)
