@@ -15,6 +15,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import Literal
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
@@ -205,35 +206,49 @@ def _check_sampler(sampler, key, rel_shape):
 
 
 def _valid_initial(leader, rel, body):
-    """Trace-time version of the checks `propagate` makes, as a boolean (no raising)."""
-    r, vx, h = leader[0], leader[1], leader[2]
+    """Trace-time version of the checks `propagate` makes (`check_leader`,
+    `check_relative`), as a boolean: a sample failing them inside the chunk would raise
+    there and abort the whole campaign."""
+    r, vx, h, inc, theta = leader[0], leader[1], leader[2], leader[4], leader[5]
     finite = jnp.all(jnp.isfinite(leader)) & jnp.all(jnp.isfinite(rel))
     p = h**2 / body.mu
     ecc = jnp.hypot(p / r - 1.0, vx * h / body.mu)
     leader_ok = (r > 0) & (h > 0) & (ecc < 1) & (p / (1 + ecc) > body.radius)
-    r_f = jnp.linalg.norm(rel[:, :3] + jnp.stack([r, 0.0, 0.0]), axis=-1)
-    return finite & leader_ok & jnp.all(r_f > body.radius)
+    pos = rel[:, :3] + jnp.stack([r, 0.0, 0.0])
+    # A follower whose ECI orbit is rectilinear (check_relative): its ECI velocity from
+    # the LVLH state, v_f = (vx, h / r, 0) + rho' + w x rho.
+    w_z = h / r**2
+    w_x = -body.k_j2 * jnp.sin(2 * inc) * jnp.sin(theta) / (h * r**3)
+    x, y, z, dx, dy, dz = (rel[:, k] for k in range(6))
+    vel = jnp.stack([vx + dx - w_z * y, h / r + dy + w_z * x - w_x * z, dz + w_x * y], -1)
+    h_f = jnp.linalg.norm(jnp.cross(pos, vel), axis=-1)
+    speed = jnp.linalg.norm(vel, axis=-1) + jnp.hypot(vx, h / r)
+    r_f = jnp.linalg.norm(pos, axis=-1)
+    falls = h_f <= 1e-9 * r_f * speed
+    return finite & leader_ok & jnp.all(r_f > body.radius) & ~jnp.any(falls)
 
 
-def _one_sample(index, key, sampler, leader0, rel0, ts, body, options):
+def _draw(index, key, sampler, leader0, rel0, body):
+    """Sample `index`: `(leader (6,), rel (N, 6), valid)`. A bad draw is replaced by the
+    nominal, which propagates safely, and flagged: one sample must not abort the chunk."""
     leader_s, rel_s = sampler(jax.random.fold_in(key, index), index)
     leader_s = jnp.asarray(leader_s, leader0.dtype)
     rel_s = jnp.broadcast_to(jnp.asarray(rel_s, rel0.dtype), rel0.shape)
     ok_in = _valid_initial(leader_s, rel_s, body)
-    # A bad draw is replaced by the nominal, which propagates safely, and flagged: one
-    # sample must not abort the chunk.
-    leader_s = jnp.where(ok_in, leader_s, leader0)
-    rel_s = jnp.where(ok_in, rel_s, rel0)
-    traj = propagate(leader_s, rel_s, ts, body=body, adjoint="forward", throw=False, **options)
-    rel, leader = traj.relative, traj.leader
+    return jnp.where(ok_in, leader_s, leader0), jnp.where(ok_in, rel_s, rel0), ok_in
+
+
+def _outcome(ok_in, solved, leader, rel, body):
+    """Failure code, separations `(T, N)`, each follower's closest approach to the leader
+    `(N,)` and the closest pair of followers (scalar) of one sample, from its leader
+    `(T, 6)` and relative states `(T, N, 6)`."""
     finite = jnp.all(jnp.isfinite(rel)) & jnp.all(jnp.isfinite(leader))
     r_l = leader[:, 0]
-    r_f = jnp.linalg.norm(rel[..., :3] + jnp.stack(
-        [r_l, jnp.zeros_like(r_l), jnp.zeros_like(r_l)], -1)[:, None, :], axis=-1)
+    r_f = jnp.sqrt((r_l[:, None] + rel[..., 0]) ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2)
     above = jnp.all(r_l > body.radius) & jnp.all(r_f > body.radius)
     code = (
         jnp.where(ok_in, 0, FAIL_INPUT)
-        | jnp.where(traj.succeeded, 0, FAIL_SOLVER)
+        | jnp.where(solved, 0, FAIL_SOLVER)
         | jnp.where(finite, 0, FAIL_NONFINITE)
         | jnp.where(above | ~finite, 0, FAIL_SURFACE)
     )
@@ -246,7 +261,50 @@ def _one_sample(index, key, sampler, leader0, rel0, ts, body, options):
         min_follower = jnp.min(d[:, iu, ju])
     else:
         min_follower = jnp.asarray(jnp.inf, rel.dtype)
-    return rel, sep, code.astype(jnp.int32), jnp.min(sep, axis=0), min_follower
+    return code.astype(jnp.int32), sep, jnp.min(sep, axis=0), min_follower
+
+
+def _one_sample(index, key, sampler, leader0, rel0, ts, body, options):
+    """One sample with its own leader and its own solve (leader dispersions)."""
+    leader_s, rel_s, ok_in = _draw(index, key, sampler, leader0, rel0, body)
+    traj = propagate(leader_s, rel_s, ts, body=body, adjoint="forward", throw=False, **options)
+    code, sep, min_leader, min_follower = _outcome(ok_in, traj.succeeded, traj.leader,
+                                                   traj.relative, body)
+    return traj.relative, sep, code, min_leader, min_follower
+
+
+def _tile_followers(disturbance, copies):
+    """The per-follower leaves of a `FormationDisturbance` repeated `copies` times along
+    their follower axis, for a formation of `copies` samples of the N followers."""
+    if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
+        return disturbance
+    followers = jax.tree_util.tree_map_with_path(
+        lambda p, x: jnp.tile(x, (copies,) + (1,) * (x.ndim - 1))
+        if disturbance._batched(p, x) else x,
+        disturbance.followers,
+    )
+    return eqx.tree_at(lambda d: d.followers, disturbance, followers)
+
+
+def _shared_solve(index, key, sampler, leader0, rel0, ts, body, options):
+    """Samples `index` `(C,)` that share the leader `leader0`, as ONE formation of C * N
+    followers: one leader, one step sequence, one while loop. Per-sample outputs as
+    `_one_sample`, but `rel` `(T, C, N, 6)` and `sep` `(T, C, N)`, plus whether the
+    solve succeeded (a scalar: it is shared)."""
+    _, rel_s, ok_in = jax.vmap(_draw, in_axes=(0,) + (None,) * 5)(
+        index, key, sampler, leader0, rel0, body
+    )
+    c, n = rel_s.shape[:2]
+    options = dict(options)
+    if options.get("disturbance") is not None:
+        options["disturbance"] = _tile_followers(options["disturbance"], c)
+    traj = propagate(leader0, rel_s.reshape(c * n, 6), ts, body=body, adjoint="forward",
+                     throw=False, **options)
+    rel = traj.relative.reshape(ts.shape[0], c, n, 6)
+    code, sep, min_leader, min_follower = jax.vmap(
+        _outcome, in_axes=(0, None, None, 1, None), out_axes=(0, 1, 0, 0)
+    )(ok_in, traj.succeeded, traj.leader, rel, body)
+    return rel, sep, code, min_leader, min_follower, traj.succeeded
 
 
 # ------------------------------------------------------------------ running statistics
@@ -274,38 +332,44 @@ def _init_running(T, N, bins, dtype):
 
 
 def _merge(state: _Running, rel, sep, ok):
-    """Fold one chunk into the running statistics (Chan et al. parallel update)."""
+    """Fold one chunk, `rel` `(T, C, N, 6)`, `sep` `(T, C, N)`, `ok` `(C,)`, into the
+    running statistics (Chan et al. parallel update)."""
     w = ok.astype(rel.dtype)
+    # A failed sample may hold NaN, which a zero weight would not remove (0 * NaN).
+    rel = jnp.where(ok[None, :, None, None], rel, 0.0)
     n_b = jnp.sum(w)
     safe_n_b = jnp.maximum(n_b, 1.0)
-    mean_b = jnp.einsum("c,c...->...", w, rel) / safe_n_b
-    dev = (rel - mean_b) * w[:, None, None, None]
-    m2_b = jnp.einsum("ctni,ctnj->tnij", dev, dev)
+    # Elementwise products summed over the sample axis: XLA:CPU fuses them into one
+    # reduction, 1.6x faster than the equivalent einsum (a batched matmul of 6 x C
+    # blocks after a transpose of the whole chunk).
+    mean_b = jnp.sum(w[None, :, None, None] * rel, axis=1) / safe_n_b
+    dev = rel - mean_b[:, None]
+    m2_b = jnp.sum(w[None, :, None, None, None] * dev[..., :, None] * dev[..., None, :], axis=1)
     n = state.count + n_b
     delta = mean_b - state.mean
     frac = jnp.where(n > 0, n_b / jnp.maximum(n, 1.0), 0.0)
     mean = state.mean + delta * frac
     m2 = state.m2 + m2_b + jnp.einsum("tni,tnj->tnij", delta, delta) * state.count * frac
 
-    okb = ok[:, None, None]
-    sep_min = jnp.minimum(state.sep_min, jnp.min(jnp.where(okb, sep, jnp.inf), axis=0))
-    sep_max = jnp.maximum(state.sep_max, jnp.max(jnp.where(okb, sep, -jnp.inf), axis=0))
+    okb = ok[None, :, None]
+    c_min = jnp.min(jnp.where(okb, sep, jnp.inf), axis=1)
+    c_max = jnp.max(jnp.where(okb, sep, -jnp.inf), axis=1)
+    sep_min = jnp.minimum(state.sep_min, c_min)
+    sep_max = jnp.maximum(state.sep_max, c_max)
 
     # The histogram spans the first valid chunk's range widened by twice its width on
     # each side; anything outside lands in the end bins and is still counted.
-    c_min = jnp.min(jnp.where(okb, sep, jnp.inf), axis=0)
-    c_max = jnp.max(jnp.where(okb, sep, -jnp.inf), axis=0)
     width = c_max - c_min
     pad = 2.0 * width + 1e-9 * jnp.abs(c_max) + 1e-12
     set_now = (~state.have_range) & (n_b > 0)
     lo = jnp.where(set_now, c_min - pad, state.lo)
     hi = jnp.where(set_now, c_max + pad, state.hi)
     bins = state.hist.shape[-1] - 2
-    pos = (sep - lo) / (hi - lo) * bins
+    pos = (sep - lo[:, None]) / (hi - lo)[:, None] * bins
     b = jnp.where(pos < 0, 0, jnp.where(pos >= bins, bins + 1, 1 + jnp.floor(pos)))
     b = jnp.where(jnp.isfinite(pos), b, bins + 1).astype(jnp.int32)
-    T, N = sep.shape[1:]
-    t_idx = jnp.broadcast_to(jnp.arange(T)[None, :, None], sep.shape)
+    T, _, N = sep.shape
+    t_idx = jnp.broadcast_to(jnp.arange(T)[:, None, None], sep.shape)
     n_idx = jnp.broadcast_to(jnp.arange(N)[None, None, :], sep.shape)
     hist = state.hist.at[t_idx, n_idx, b].add(jnp.broadcast_to(okb, sep.shape).astype(jnp.int32))
     return _Running(n, mean, m2, sep_min, sep_max, lo, hi, state.have_range | (n_b > 0), hist)
@@ -313,30 +377,71 @@ def _merge(state: _Running, rel, sep, ok):
 
 @eqx.filter_jit
 def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options, chunk_size,
-               mesh):
-    """Per-sample outputs of one chunk, the sample axis sharded over `mesh`."""
+               mesh, shared):
+    """Per-sample outputs of one chunk, the sample axis sharded over `mesh`: `rel`
+    `(T, C, N, 6)`, `sep` `(T, C, N)`, `ok` `(C,)`, the replicated `(code, min_leader,
+    min_follower)`, and whether every solve succeeded. With `shared` (every sample has
+    the leader `leader0`) each device solves its samples as one formation."""
     index = start + jnp.arange(chunk_size)
+    axis = mesh.axis_names[0]
+    if shared:
+        def local(idx):
+            *out, solved = _shared_solve(idx, key, sampler, leader0, rel0, ts, body, options)
+            return (*out, solved[None])
 
-    def local(idx):
-        return jax.vmap(_one_sample, in_axes=(0,) + (None,) * 7)(
-            idx, key, sampler, leader0, rel0, ts, body, options
-        )
-
-    if mesh.devices.size > 1:
-        # The sample axis is split over the mesh and jit partitions the vmapped solve.
-        # (jax.shard_map, with one while loop per device, compiled slower and ran slower
-        # on CPU devices.) On one device the constraint is skipped: it only costs time.
-        index = jax.lax.with_sharding_constraint(
-            index, NamedSharding(mesh, P(mesh.axis_names[0]))
-        )
-    rel, sep, code, min_leader, min_follower = local(index)
+        if mesh.devices.size > 1:
+            # One independent solve per device, each with its own step sequence: under
+            # plain jit the shared while loop would synchronize the devices every step.
+            # check_vma=False: propagate's input checks are not replication-typed.
+            local = jax.shard_map(
+                local, mesh=mesh, in_specs=P(axis),
+                out_specs=(P(None, axis), P(None, axis), P(axis), P(axis), P(axis), P(axis)),
+                check_vma=False,
+            )
+        rel, sep, code, min_leader, min_follower, solved = local(index)
+        solved = jnp.all(solved)
+    else:
+        if mesh.devices.size > 1:
+            # The sample axis is split over the mesh and jit partitions the vmapped
+            # solve. (jax.shard_map, with one while loop per device, compiled slower and
+            # ran slower on CPU devices.) On one device the constraint only costs time.
+            index = jax.lax.with_sharding_constraint(index, NamedSharding(mesh, P(axis)))
+        rel, sep, code, min_leader, min_follower = jax.vmap(
+            _one_sample, in_axes=(0,) + (None,) * 7
+        )(index, key, sampler, leader0, rel0, ts, body, options)
+        # Failures are per sample here, and flagged in `code`.
+        rel, sep, solved = jnp.swapaxes(rel, 0, 1), jnp.swapaxes(sep, 0, 1), jnp.asarray(True)
     in_run = index < n_samples
     code = jnp.where(in_run, code, 0)
     ok = in_run & (code == 0)
-    small = (code, min_leader, min_follower)
+    small = (code, min_leader, min_follower, solved)
     if mesh.devices.size > 1:
         small = jax.lax.with_sharding_constraint(small, NamedSharding(mesh, P()))
     return rel, sep, ok, small
+
+
+def _leader_is_nominal(sampler, key, leader0) -> bool:
+    """Whether every sample's leader is `leader0`: then a chunk is one formation solve.
+
+    True for a `GaussianSampler` without leader dispersion, and for any sampler whose
+    leader output does not depend on its arguments (read from its jaxpr) and equals
+    `leader0`."""
+    if isinstance(sampler, GaussianSampler):
+        return (sampler.leader_root is None and sampler.element_root is None
+                and bool(jnp.array_equal(sampler.leader0, leader0)))
+    index = jnp.zeros((), jnp.int32)
+    jaxpr = jax.make_jaxpr(lambda k, i: jnp.asarray(sampler(k, i)[0]))(key, index).jaxpr
+    # Forward dependence: a variable depends on the arguments if any input of the
+    # equation that made it does (sub-jaxprs are taken whole, conservatively).
+    depends = set(jaxpr.invars)
+    for eqn in jaxpr.eqns:
+        if any(not isinstance(v, Literal) and v in depends for v in eqn.invars):
+            depends.update(eqn.outvars)
+    out = jaxpr.outvars[0]
+    if not isinstance(out, Literal) and out in depends:
+        return False
+    leader = jnp.asarray(sampler(key, index)[0], leader0.dtype)
+    return leader.shape == leader0.shape and bool(jnp.array_equal(leader, leader0))
 
 
 # Compiled on its own: fused into the chunk above it costs far more compile time.
@@ -409,7 +514,8 @@ class MonteCarloResult(eqx.Module):
 
 
 def _histogram_percentiles(hist, lo, hi, smin, smax, qs):
-    """Percentiles from per-(t, j) histograms with linear interpolation in each bin."""
+    """Percentiles `(P, T, N)` from per-(t, j) histograms `(T, N, bins + 2)`, linear
+    interpolation within a bin."""
     bins = hist.shape[-1] - 2
     inner = lo[..., None] + (hi - lo)[..., None] * np.arange(bins + 1) / bins
     # Edges of the under-/overflow bins are the exact extremes (clipped to the range).
@@ -418,13 +524,19 @@ def _histogram_percentiles(hist, lo, hi, smin, smax, qs):
     )
     cum = np.concatenate([np.zeros(hist.shape[:-1] + (1,)), np.cumsum(hist, -1)], -1)
     total = cum[..., -1]
+    take = lambda a, i: np.take_along_axis(a, i[..., None], -1)[..., 0]  # noqa: E731
     out = np.full((len(qs),) + hist.shape[:-1], np.nan)
-    for k, q in enumerate(qs):
+    for p, q in enumerate(qs):
+        # np.interp(target, cum, edges) for all (t, j) at once: interpolate from the
+        # last k - 1 with cum[k - 1] <= target (skipping a run of empty bins), and
+        # edges[-1] at the total.
         target = q / 100.0 * total
-        for idx in np.ndindex(hist.shape[:-1]):
-            if total[idx] == 0:
-                continue
-            out[(k,) + idx] = np.interp(target[idx], cum[idx], edges[idx])
+        # cum is non-decreasing: the count of cum <= target is the first index above it.
+        k = np.argmax(cum > target[..., None], axis=-1).clip(1, bins + 2)
+        c0, c1, e0, e1 = take(cum, k - 1), take(cum, k), take(edges, k - 1), take(edges, k)
+        frac = np.where(c1 > c0, (target - c0) / np.where(c1 > c0, c1 - c0, 1.0), 0.0)
+        value = np.where(target >= total, edges[..., -1], e0 + frac * (e1 - e0))
+        out[p] = np.where(total > 0, value, np.nan)
     return out
 
 
@@ -563,11 +675,15 @@ def monte_carlo(
 
         starts = tqdm(starts, total=n_chunks, desc="Monte Carlo", unit="chunk")
     n_total = jnp.asarray(n_samples)
+    shared = _leader_is_nominal(sampler, key, leader0)
     for start in starts:
-        rel, sep, ok, (c, ml, mf) = _run_chunk(
-            jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body, options,
-            chunk, mesh,
-        )
+        args = (jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body, options,
+                chunk, mesh)
+        rel, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, shared)
+        if shared and not bool(solved):
+            # The chunk's one solve failed (e.g. max_steps, for a sample that falls
+            # towards the centre): solved again sample by sample, only the culprits fail.
+            rel, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, False)
         state = _merge_jit(state, rel, sep, ok)
         stop = min(start + chunk, n_samples)
         codes[start:stop] = np.asarray(c)[: stop - start]

@@ -14,9 +14,11 @@ import pytest
 from jax import Array
 
 import formation_jax as fj
+from formation_jax import _montecarlo as mc
 from formation_jax._covariance import linear_covariance, predict_covariance
 from formation_jax._montecarlo import (
     FAIL_INPUT,
+    FAIL_SOLVER,
     FAIL_SURFACE,
     gaussian_sampler,
     monte_carlo,
@@ -100,8 +102,9 @@ class _Designed(eqx.Module):
     """A test sampler. Sample `index` is Gaussian draw number `source[index]` about REL0
     (leader fixed). With `antithetic`, samples 2k and 2k + 1 take opposite deviations, so
     their mean has no odd-order terms and isolates the second-order shift of the mean.
-    Samples `nan_at`, `inside_at`, `dive_at` are broken: NaN, a follower inside the
-    Earth, a follower that falls below the surface during the run. (One class for all
+    Samples `nan_at`, `inside_at`, `dive_at`, `fall_at` are broken: NaN, a follower
+    inside the Earth, a follower that falls below the surface during the run, a
+    follower falling almost through the centre (its solve cannot finish). (One class for all
     tests, with array fields only, so that they share one compiled chunk.)"""
 
     root: Array
@@ -111,6 +114,7 @@ class _Designed(eqx.Module):
     nan_at: Array
     inside_at: Array
     dive_at: Array
+    fall_at: Array
 
     def __call__(self, key, index):
         del key
@@ -125,15 +129,21 @@ class _Designed(eqx.Module):
         # so its perigee (~4800 km) is inside the Earth.
         dive = jnp.array([-400.0, 0, 0, 0, 0, 0])
         rel = jnp.where(index == self.dive_at, rel.at[1].set(dive), rel)
+        # 100 km above the leader with an ECI velocity of 0.1 m/s along track (in LVLH
+        # axes: against the leader's velocity and the frame's rotation; y = z = 0, so
+        # only w_z counts): a valid orbit whose perigee is ~1 mm from the centre.
+        r, vx, h = LEADER0[0], LEADER0[1], LEADER0[2]
+        rest = jnp.array([100.0, 0.0, 0.0, -vx, -h / r - h / r**2 * 100.0 + 1e-4, 0.0])
+        rel = jnp.where(index == self.fall_at, rel.at[0].set(rest), rel)
         return jnp.asarray(LEADER0), rel
 
 
-def _designed(cov, source, antithetic=False, broken=(-1, -1, -1)):
+def _designed(cov, source, antithetic=False, broken=(-1, -1, -1, -1)):
     padded = np.zeros(1024, int)  # one shape for every test
     padded[: len(source)] = source
     return _Designed(jnp.asarray(np.linalg.cholesky(cov)), jax.random.key(11),
                      jnp.asarray(padded), jnp.asarray(antithetic),
-                     *(jnp.asarray(b) for b in broken))
+                     *(jnp.asarray(b) for b in tuple(broken) + (-1,) * (4 - len(broken))))
 
 
 def test_second_order_mean_beats_linear_for_large_dispersions():
@@ -164,17 +174,56 @@ def test_failed_samples_are_reported_and_excluded():
     assert dict(a.failures())[3] == "invalid initial state"
     assert np.all(np.isnan(a.min_leader_distance[sorted(broken)]))
 
-    # The same valid draws without the broken ones: identical statistics.
+    # The same valid draws without the broken ones: the same statistics. The leader is
+    # shared, so each chunk is one formation solve whose steps are sized for its worst
+    # follower: with the diving sample in it, the kept samples take other steps than
+    # without it and agree to the solver's accuracy (rtol 1e-11 of ~1 km: ~1e-11 km
+    # here), not to rounding. Including a broken sample would move the mean by ~1 km
+    # (or make it NaN), ~1e9 times these bounds.
     keep = np.setdiff1d(np.arange(n), sorted(broken))
     src = np.zeros(n, int)
     src[: keep.size] = keep
     b = monte_carlo(LEADER0, REL0, TS, jax.random.key(0), keep.size, **kw,
                     sampler=_designed(TINY_COV, src))
     assert b.n_failed == 0 and b.n_ok == a.n_ok
-    np.testing.assert_allclose(a.mean, b.mean, rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(a.cov, b.cov, rtol=1e-9, atol=1e-20)
-    np.testing.assert_allclose(a.separation_percentiles, b.separation_percentiles, rtol=1e-12)
-    np.testing.assert_array_equal(a.min_leader_distance[keep], b.min_leader_distance)
+    np.testing.assert_allclose(a.mean, b.mean, rtol=0, atol=1e-10)
+    # Sample covariances (~1e-6 km^2 in position) move by ~ 2 * 1 m * 1e-11 km.
+    np.testing.assert_allclose(a.cov, b.cov, rtol=1e-6, atol=1e-20)
+    np.testing.assert_allclose(a.min_leader_distance[keep], b.min_leader_distance, rtol=0,
+                               atol=1e-10)
+    # A sample shifted by 1e-11 km may cross into a neighbouring bin: one bin's width.
+    bin_width = (a.separation_max - a.separation_min) * 5 / 4096
+    assert np.all(np.abs(a.separation_percentiles - b.separation_percentiles)
+                  <= bin_width + 1e-12)
+
+
+def test_failed_shared_solve_is_redone_per_sample_and_both_agree(monkeypatch):
+    # The leader is shared, so a chunk is one formation solve. Sample 5 falls almost
+    # through the centre: that solve hits max_steps, and the chunk is solved again
+    # sample by sample, where only sample 5 fails.
+    kw = dict(chunk_size=8, progress=False, max_steps=4000)
+    key = jax.random.key(0)
+    a = monte_carlo(LEADER0, REL0, TS, key, 8, **kw,
+                    sampler=_designed(TINY_COV, np.arange(8), broken=(-1, -1, -1, 5)))
+    np.testing.assert_array_equal(a.failed_indices, [5])
+    assert a.failure_codes[0] & FAIL_SOLVER and a.n_ok == 7
+    keep = np.array([0, 1, 2, 3, 4, 6, 7])
+    shared = monte_carlo(LEADER0, REL0, TS, key, 7, **kw, sampler=_designed(TINY_COV, keep))
+    monkeypatch.setattr(mc, "_leader_is_nominal", lambda *args: False)
+    alone = monte_carlo(LEADER0, REL0, TS, key, 7, **kw, sampler=_designed(TINY_COV, keep))
+    # Sample by sample both times: the same solves, equal up to the order of the sums.
+    for f in ("mean", "cov", "separation_percentiles", "min_follower_distance"):
+        np.testing.assert_allclose(getattr(a, f)[..., keep] if f == "min_follower_distance"
+                                   else getattr(a, f), getattr(alone, f), rtol=1e-12,
+                                   err_msg=f)
+    # One shared solve against one solve per sample: the same samples, steps sized for
+    # the worst follower of the chunk instead of each sample's own, so equal to the
+    # solver's accuracy (rtol 1e-11 of ~1 km).
+    assert shared.n_ok == alone.n_ok == 7
+    np.testing.assert_allclose(shared.mean, alone.mean, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(shared.cov, alone.cov, rtol=1e-6, atol=1e-20)
+    np.testing.assert_allclose(shared.min_leader_distance, alone.min_leader_distance,
+                               rtol=0, atol=1e-10)
 
 
 _SHARDED_SCRIPT = textwrap.dedent("""

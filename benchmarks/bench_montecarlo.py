@@ -1,0 +1,126 @@
+"""Monte Carlo throughput against the same samples pushed through plain `propagate`.
+
+Task (issue 12): a LEO leader and N = 4 followers, 5 orbits, 161 output times, default
+tolerances, Gaussian dispersions of the followers' relative states (1 cm, 10 um/s).
+
+Compared against, in the same process, on the same samples (drawn with the same
+`jax.random.fold_in(key, i)` keys by the same sampler):
+
+- rel-only dispersion: `monte_carlo(..., rel_cov=...)` against ONE batched `propagate`
+  of all n * N followers about the nominal leader (what a user would write by hand;
+  it keeps every trajectory, monte_carlo keeps only running statistics).
+- leader dispersion (`--leader`): every sample has its own leader, so the honest
+  baseline is `jax.vmap(propagate)` over the samples' (leader, rel) pairs, in pieces of
+  the chunk size (one piece of all samples would not fit in memory at 20,000).
+
+Printed: samples/s of both, their ratio (aim >= 0.8), and the first chunk's compile
+time (first call of a one-chunk run minus a warm call of the same run; aim < 10 s).
+Times are the best of `--repeats` interleaved runs, wall clock, float64.
+
+Run:  python benchmarks/bench_montecarlo.py            (20,000 samples; ~1 min)
+      python benchmarks/bench_montecarlo.py --quick    (2,048 samples, a smoke test)
+      python benchmarks/bench_montecarlo.py --leader   (adds the leader-dispersion case)
+Needs only the core install.
+"""
+
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import formation_jax as fj  # noqa: E402
+from formation_jax._montecarlo import gaussian_sampler  # noqa: E402
+
+MU = 398600.4418
+A = 7000.0
+PERIOD = 2 * np.pi * np.sqrt(A**3 / MU)
+LEADER0 = fj.leader_from_elements(A, 0.01, np.radians(51.6), 0.3, 0.5, 0.2)
+REL0 = jnp.array([
+    [0.5, 1.0, 0.3, 1e-4, -2e-4, 3e-4],
+    [-1.0, 0.2, 0.5, 0.0, 2e-4, -1e-4],
+    [0.0, -2.0, -0.4, 2e-4, 0.0, 0.0],
+    [0.3, 3.0, 0.0, -1e-4, -1e-4, 2e-4],
+])
+TS = jnp.linspace(0.0, 5 * PERIOD, 161)
+REL_COV = np.diag([1e-2] * 3 + [1e-5] * 3) ** 2
+LEADER_COV = np.diag([1e-3, 1e-6, 1e-3, 1e-7, 1e-7, 1e-7]) ** 2
+KEY = jax.random.key(0)
+
+
+def _samples(n, **cov):
+    """The samples monte_carlo draws: sample i from fold_in(KEY, i)."""
+    sampler = gaussian_sampler(LEADER0, REL0, **cov)
+    keys = jax.vmap(lambda i: jax.random.fold_in(KEY, i))(jnp.arange(n))
+    return jax.jit(jax.vmap(sampler))(keys, jnp.arange(n))
+
+
+def _wall(f):
+    t = time.perf_counter()
+    jax.block_until_ready(f())
+    return time.perf_counter() - t
+
+
+def _compile_time(chunk, **cov):
+    """First call of a one-chunk campaign (traces and compiles) minus a warm call."""
+    run = lambda: fj.monte_carlo(LEADER0, REL0, TS, KEY, chunk, chunk_size=chunk,  # noqa: E731
+                                 progress=False, **cov).mean
+    first = _wall(run)
+    return first - min(_wall(run) for _ in range(2))
+
+
+def case(name, n, chunk, repeats, baseline, **cov):
+    compile_s = _compile_time(chunk, **cov)
+    mc = lambda: fj.monte_carlo(LEADER0, REL0, TS, KEY, n, chunk_size=chunk,  # noqa: E731
+                                progress=False, **cov).mean
+    _wall(baseline)  # compile
+    t_mc, t_base = [], []
+    for _ in range(repeats):  # interleaved: the machine's load hits both alike
+        t_mc.append(_wall(mc))
+        t_base.append(_wall(baseline))
+    mc_rate, base_rate = n / min(t_mc), n / min(t_base)
+    print(f"{name}: n={n}, chunk={chunk}, N={REL0.shape[0]}, T={TS.shape[0]}, 5 orbits, "
+          f"{len(jax.devices())} {jax.devices()[0].platform} device(s)")
+    print(f"  monte_carlo        {min(t_mc):7.2f} s  {mc_rate:7.0f} samples/s")
+    print(f"  baseline           {min(t_base):7.2f} s  {base_rate:7.0f} samples/s")
+    print(f"  ratio monte_carlo / baseline: {mc_rate / base_rate:.2f}x")
+    print(f"  first chunk compile: {compile_s:.1f} s")
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true", help="2,048 samples, 1 repeat")
+    p.add_argument("--leader", action="store_true", help="also the leader-dispersion case")
+    p.add_argument("--chunk", type=int, default=1024)
+    p.add_argument("--repeats", type=int, default=None)
+    args = p.parse_args()
+    n = 2048 if args.quick else 20_000
+    repeats = args.repeats or (1 if args.quick else 3)
+    print(f"jax {jax.__version__}, devices {jax.devices()}")
+
+    _, rel = _samples(n, rel_cov=REL_COV)
+    flat = rel.reshape(-1, 6)
+    case("rel-only dispersion vs one batched propagate of all n * N followers", n,
+         args.chunk, repeats, lambda: fj.propagate(LEADER0, flat, TS).relative,
+         rel_cov=REL_COV)
+
+    if args.leader:
+        n_l = n // 4
+        leaders, rels = _samples(n_l, rel_cov=REL_COV, leader_cov=LEADER_COV)
+        one = jax.jit(jax.vmap(lambda lead, r: fj.propagate(
+            lead, r, TS, throw=False, adjoint="forward").relative))
+
+        def per_sample():
+            return [one(leaders[i:i + args.chunk], rels[i:i + args.chunk])
+                    for i in range(0, n_l, args.chunk)]
+
+        case("leader dispersion vs jax.vmap(propagate) over the samples", n_l, args.chunk,
+             repeats, per_sample, rel_cov=REL_COV, leader_cov=LEADER_COV)
+
+
+if __name__ == "__main__":
+    main()
