@@ -16,11 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.extend.core import Literal
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body, check_body
+from ._distributed import global_mesh
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
 from ._propagate import (
@@ -540,13 +541,6 @@ def _histogram_percentiles(hist, lo, hi, smin, smax, qs):
     return out
 
 
-def _mesh(devices):
-    devices = jax.devices() if devices is None else list(devices)
-    if not devices:
-        raise ValueError("devices must name at least one device")
-    return Mesh(np.array(devices), ("samples",))
-
-
 def monte_carlo(
     leader0: Float[ArrayLike, "6"],
     rel0: Float[ArrayLike, "N 6"],
@@ -602,15 +596,27 @@ def monte_carlo(
     surface at an output time is excluded from the statistics and reported by index in
     `failed_indices` / `failure_codes`; the others are kept.
 
+    **Speed.** When every sample has the nominal leader (`rel_cov` only, or a sampler
+    whose leader output is the constant `leader0`), a chunk is one formation solve of
+    `chunk_size * N` followers with one leader and one step sequence, sized for the
+    chunk's worst follower: as fast per sample as one batched `propagate`, and each
+    sample at least as accurate as its own solve would be (results depend on
+    `chunk_size` and on the devices at the solver's tolerance, not at rounding). If
+    that solve fails (a sample that makes it hit `max_steps`), the chunk is solved
+    again sample by sample, so only the culprits fail. With a dispersed leader each
+    sample is its own solve, vmapped.
+
     **Scale-out.** The sample axis of every chunk is placed on a 1-d
-    `jax.sharding.Mesh` over `devices` (`NamedSharding(mesh, P("samples"))`) and jit
-    partitions the vmapped solve, so each device propagates its share; the statistics
-    are reduced across devices on device and come back replicated. The same call
-    therefore runs on one CPU, on several CPU devices (set
-    `XLA_FLAGS=--xla_force_host_platform_device_count=K` before importing jax), on GPUs,
-    and on several hosts: call `jax.distributed.initialize()` in every process first and
-    run the same script everywhere with the same key; `jax.devices()` then lists the
-    devices of all hosts and every process receives the same result.
+    `jax.sharding.Mesh` over `devices` (`NamedSharding(mesh, P("samples"))`): each
+    device propagates its share (with a shared leader, as its own formation solve,
+    through `jax.shard_map`); the statistics are reduced across devices on device and
+    come back replicated. The same call therefore runs on one CPU, on several CPU
+    devices (`jax.config.update("jax_num_cpu_devices", K)` before JAX starts, see the
+    README), on GPUs, and over several processes or hosts: call
+    `jax.distributed.initialize(...)` in every process first and run the same script
+    everywhere with the same key; `jax.devices()` then lists the devices of all
+    processes and every process receives the same result (tested with two local CPU
+    processes, tests/test_distributed.py).
 
     **Returns:** a `MonteCarloResult`.
     """
@@ -654,7 +660,7 @@ def monte_carlo(
 
         span = (float(ts[0]), float(ts[-1]))
         options["disturbance"] = check_disturbance(disturbance, rel0.shape[0], span)
-    mesh = _mesh(devices)
+    mesh = global_mesh("samples", devices)
     n_dev = mesh.devices.size
     n_samples = int(n_samples)
     # A run smaller than a chunk is padded to the next power of two only, which bounds
