@@ -8,14 +8,18 @@ Compared against, in the same process, on the same samples (drawn with the same
 
 - rel-only dispersion: `monte_carlo(..., rel_cov=...)` against ONE batched `propagate`
   of all n * N followers about the nominal leader (what a user would write by hand;
-  it keeps every trajectory, monte_carlo keeps only running statistics).
+  it keeps every trajectory, monte_carlo keeps only running statistics), and against
+  `propagate` of the same chunks one after another (the propagation monte_carlo does,
+  without its statistics).
 - leader dispersion (`--leader`): every sample has its own leader, so the honest
   baseline is `jax.vmap(propagate)` over the samples' (leader, rel) pairs, in pieces of
   the chunk size (one piece of all samples would not fit in memory at 20,000).
 
-Printed: samples/s of both, their ratio (aim >= 0.8), and the first chunk's compile
-time (first call of a one-chunk run minus a warm call of the same run; aim < 10 s).
-Times are the best of `--repeats` interleaved runs, wall clock, float64.
+Printed: samples/s of each, the ratios (monte_carlo's throughput over the baseline's;
+aim >= 0.8), and the first chunk's compile time (first call of a one-chunk run minus a
+warm call of the same run; aim < 10 s). Times are the best of `--repeats` interleaved
+runs, float64, as wall clock and as this process's CPU time (user + system, all
+threads), which a busy machine disturbs less.
 
 Run:  python benchmarks/bench_montecarlo.py            (20,000 samples; ~1 min)
       python benchmarks/bench_montecarlo.py --quick    (2,048 samples, a smoke test)
@@ -60,35 +64,40 @@ def _samples(n, **cov):
 
 
 def _wall(f):
-    t = time.perf_counter()
+    """(wall s, CPU s of this process): on a busy machine the CPU time is the steadier."""
+    t, c = time.perf_counter(), time.process_time()
     jax.block_until_ready(f())
-    return time.perf_counter() - t
+    return time.perf_counter() - t, time.process_time() - c
 
 
 def _compile_time(chunk, **cov):
     """First call of a one-chunk campaign (traces and compiles) minus a warm call."""
     run = lambda: fj.monte_carlo(LEADER0, REL0, TS, KEY, chunk, chunk_size=chunk,  # noqa: E731
                                  progress=False, **cov).mean
-    first = _wall(run)
-    return first - min(_wall(run) for _ in range(2))
+    first = np.array(_wall(run))
+    return first - np.min([_wall(run) for _ in range(2)], axis=0)
 
 
-def case(name, n, chunk, repeats, baseline, **cov):
+def case(name, n, chunk, repeats, baselines, **cov):
     compile_s = _compile_time(chunk, **cov)
     mc = lambda: fj.monte_carlo(LEADER0, REL0, TS, KEY, n, chunk_size=chunk,  # noqa: E731
                                 progress=False, **cov).mean
-    _wall(baseline)  # compile
-    t_mc, t_base = [], []
-    for _ in range(repeats):  # interleaved: the machine's load hits both alike
-        t_mc.append(_wall(mc))
-        t_base.append(_wall(baseline))
-    mc_rate, base_rate = n / min(t_mc), n / min(t_base)
+    runs = {"monte_carlo": mc} | baselines
+    for f in baselines.values():
+        _wall(f)  # compile
+    times = {k: [] for k in runs}
+    for _ in range(repeats):  # interleaved: the machine's load hits all alike
+        for k, f in runs.items():
+            times[k].append(_wall(f))
+    best = {k: np.min(v, axis=0) for k, v in times.items()}  # wall and CPU separately
     print(f"{name}: n={n}, chunk={chunk}, N={REL0.shape[0]}, T={TS.shape[0]}, 5 orbits, "
           f"{len(jax.devices())} {jax.devices()[0].platform} device(s)")
-    print(f"  monte_carlo        {min(t_mc):7.2f} s  {mc_rate:7.0f} samples/s")
-    print(f"  baseline           {min(t_base):7.2f} s  {base_rate:7.0f} samples/s")
-    print(f"  ratio monte_carlo / baseline: {mc_rate / base_rate:.2f}x")
-    print(f"  first chunk compile: {compile_s:.1f} s")
+    for k, (wall, cpu) in best.items():
+        print(f"  {k:<40} wall {wall:7.2f} s {n / wall:7.0f} samples/s | CPU {cpu:7.2f} s")
+    for k in baselines:
+        wall, cpu = best[k] / best["monte_carlo"]
+        print(f"  samples/s of monte_carlo / of {k}: wall {wall:.2f}x, CPU {cpu:.2f}x")
+    print(f"  first chunk compile: wall {compile_s[0]:.1f} s, CPU {compile_s[1]:.1f} s")
 
 
 def main():
@@ -104,9 +113,15 @@ def main():
 
     _, rel = _samples(n, rel_cov=REL_COV)
     flat = rel.reshape(-1, 6)
-    case("rel-only dispersion vs one batched propagate of all n * N followers", n,
-         args.chunk, repeats, lambda: fj.propagate(LEADER0, flat, TS).relative,
-         rel_cov=REL_COV)
+    pieces = [flat[i * REL0.shape[0]:(i + args.chunk) * REL0.shape[0]]
+              for i in range(0, n, args.chunk)]
+    case("rel-only dispersion", n, args.chunk, repeats, {
+        "one batched propagate, n * N followers": lambda: fj.propagate(LEADER0, flat,
+                                                                       TS).relative,
+        # The same chunking without statistics: what the statistics themselves cost.
+        "propagate per chunk, chunk * N followers": lambda: [
+            fj.propagate(LEADER0, p, TS).relative for p in pieces],
+    }, rel_cov=REL_COV)
 
     if args.leader:
         n_l = n // 4
@@ -118,8 +133,9 @@ def main():
             return [one(leaders[i:i + args.chunk], rels[i:i + args.chunk])
                     for i in range(0, n_l, args.chunk)]
 
-        case("leader dispersion vs jax.vmap(propagate) over the samples", n_l, args.chunk,
-             repeats, per_sample, rel_cov=REL_COV, leader_cov=LEADER_COV)
+        case("leader dispersion", n_l, args.chunk, repeats,
+             {"jax.vmap(propagate) per chunk": per_sample},
+             rel_cov=REL_COV, leader_cov=LEADER_COV)
 
 
 if __name__ == "__main__":
