@@ -599,8 +599,8 @@ def monte_carlo(
     **Speed.** When every sample has the nominal leader (`rel_cov` only, or a sampler
     whose leader output is the constant `leader0`), a chunk is one formation solve of
     `chunk_size * N` followers with one leader and one step sequence, sized for the
-    chunk's worst follower: as fast per sample as one batched `propagate`, and each
-    sample at least as accurate as its own solve would be (results depend on
+    chunk's worst follower: as fast per sample as one batched `propagate`, and every
+    follower's step error still within its own tolerance (so results depend on
     `chunk_size` and on the devices at the solver's tolerance, not at rounding). If
     that solve fails (a sample that makes it hit `max_steps`), the chunk is solved
     again sample by sample, so only the culprits fail. With a dispersed leader each
