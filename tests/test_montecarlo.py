@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -224,6 +225,25 @@ def test_failed_shared_solve_is_redone_per_sample_and_both_agree(monkeypatch):
     np.testing.assert_allclose(shared.cov, alone.cov, rtol=1e-6, atol=1e-20)
     np.testing.assert_allclose(shared.min_leader_distance, alone.min_leader_distance,
                                rtol=0, atol=1e-10)
+
+
+def test_per_follower_disturbance_in_the_shared_solve(monkeypatch):
+    # In the shared solve a chunk's C samples are C * N followers: the per-follower
+    # ballistic coefficients must follow each sample's followers. Against one solve per
+    # sample, where they are used as given; follower 1's drag (B = 0.2 against 0.01)
+    # moves it ~0.8 km in 5000 s at 400 km, so a mix-up could not hide in the tolerance.
+    leader0 = fj.leader_from_elements(6378.137 + 400.0, 1e-3, 0.9, 0.3, 0.5, 0.2)
+    d = fj.FormationDisturbance(fj.Drag(0.01), fj.Drag(jnp.array([0.01, 0.2])),
+                                per_follower=("ballistic",))
+    kw = dict(rel_cov=TINY_COV, disturbance=d, progress=False, chunk_size=4,
+              solver=diffrax.Tsit5(), rtol=1e-9)
+    ts = np.linspace(0.0, 5000.0, 3)
+    shared = monte_carlo(leader0, REL0, ts, jax.random.key(0), 4, **kw)
+    monkeypatch.setattr(mc, "_leader_is_nominal", lambda *args: False)
+    alone = monte_carlo(leader0, REL0, ts, jax.random.key(0), 4, **kw)
+    assert shared.n_ok == alone.n_ok == 4
+    np.testing.assert_allclose(shared.mean, alone.mean, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(shared.cov, alone.cov, rtol=1e-5, atol=1e-20)
 
 
 _SHARDED_SCRIPT = textwrap.dedent("""
