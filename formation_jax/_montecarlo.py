@@ -19,6 +19,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
+from ._accuracy import check_accuracy, choose_tolerances, resolve_tolerances
 from ._body import EARTH, Body, check_body
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
@@ -26,11 +27,20 @@ from ._propagate import (
     DEFAULT_ATOL,
     DEFAULT_MAX_STEPS,
     DEFAULT_RTOL,
+    _in_graph_checks_off,
+    _solve_nonlinear,
     check_relative,
     check_times,
     propagate,
 )
-from ._validate import check_atol, check_dt0, check_max_steps, check_rtol
+from ._validate import (
+    check_atol,
+    check_dt0,
+    check_max_steps,
+    check_rtol,
+    floor_tolerances,
+    is_low_precision,
+)
 
 # Failure codes are bit flags: one sample may fail for several reasons.
 FAIL_INPUT = 1
@@ -199,6 +209,19 @@ def _check_sampler(sampler, key, rel_shape):
             f"sampler(key, index) must return (leader (6,), rel ({n}, 6)), matching rel0; "
             f"got shapes {leader_shape} and {rel_out}"
         )
+
+
+def _nominal_tolerances(leader0, rel0, ts, body, options, accuracy):
+    """rtol, atol for `accuracy`, calibrated on the nominal formation (as `propagate`)."""
+    if is_low_precision(leader0.dtype):
+        return floor_tolerances(leader0.dtype, DEFAULT_RTOL, DEFAULT_ATOL)
+    solver = options["solver"] or diffrax.Dopri8()
+    with _in_graph_checks_off(True):
+        chosen = choose_tolerances(
+            _solve_nonlinear, leader0, rel0, ts, body, solver, options["max_steps"],
+            options["dt0"], options.get("disturbance"), accuracy, True,
+        )
+    return float(chosen.rtol), float(chosen.atol)
 
 
 # ---------------------------------------------------------------------- per sample
@@ -452,8 +475,9 @@ def monte_carlo(
     histogram_bins: int = 4096,
     devices=None,
     progress: bool = True,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
+    accuracy: float | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
     solver: diffrax.AbstractSolver | None = None,
     max_steps: int = DEFAULT_MAX_STEPS,
     dt0: float | None = None,
@@ -482,7 +506,12 @@ def monte_carlo(
     - `devices`: devices to shard the sample axis over; default `jax.devices()`.
     - `progress`: show a tqdm bar over chunks.
     - solver options and `disturbance` as `propagate` (the same disturbance for every
-      sample).
+      sample). `accuracy` (km, default 1e-6 when neither `rtol` nor `atol` is given)
+      is calibrated once, on the nominal formation, and the chosen tolerances are used
+      for every sample (`MonteCarloResult` does not carry them; call
+      `propagate(leader0, rel0, ts)` and read `Trajectory.rtol` to see them). For
+      dispersions that widen the formation well beyond the nominal's separations, pass
+      a tighter `accuracy` or `rtol`.
 
     **Failures.** A sample whose initial state is invalid (non-finite, not an elliptic
     orbit above the surface, or a follower inside the body), whose solve fails (e.g.
@@ -502,7 +531,11 @@ def monte_carlo(
 
     **Returns:** a `MonteCarloResult`.
     """
-    rtol, atol = check_rtol(rtol), check_atol(atol)
+    accuracy, rtol, atol = resolve_tolerances(accuracy, rtol, atol, DEFAULT_RTOL, DEFAULT_ATOL)
+    if accuracy is not None:
+        accuracy = check_accuracy(accuracy)
+    else:
+        rtol, atol = check_rtol(rtol), check_atol(atol)
     max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
     body = check_body(body)
     leader0 = jnp.asarray(leader0)
@@ -535,13 +568,15 @@ def monte_carlo(
     dtype = jnp.result_type(leader0, rel0, ts, float)
     leader0, rel0, ts = (x.astype(dtype) for x in (leader0, rel0, ts))
     body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
-    options = dict(rtol=float(rtol), atol=float(atol), solver=solver, max_steps=max_steps,
-                   dt0=dt0)
+    options = dict(solver=solver, max_steps=max_steps, dt0=dt0)
     if disturbance is not None:
         from ._disturbance import check_disturbance
 
         span = (float(ts[0]), float(ts[-1]))
         options["disturbance"] = check_disturbance(disturbance, rel0.shape[0], span)
+    if accuracy is not None:
+        rtol, atol = _nominal_tolerances(leader0, rel0, ts, body, options, accuracy)
+    options.update(rtol=float(rtol), atol=float(atol))
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
     n_samples = int(n_samples)

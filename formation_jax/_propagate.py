@@ -3,6 +3,7 @@
 import contextlib
 import functools
 import sys
+import warnings
 from typing import Literal
 
 import diffrax
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from ._accuracy import RTOL_MIN, check_accuracy, choose_tolerances, resolve_tolerances
 from ._body import EARTH, Body, check_body
 from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
@@ -27,14 +29,16 @@ from ._validate import (
     check_rtol,
     floor_tolerances,
     host_values,
+    is_low_precision,
     require,
     require_finite,
     warn_if_low_precision,
 )
 
-# Defaults chosen by tests/test_accuracy.py and docs in README ("Accuracy and cost"):
-# relative positions within 1 mm of an ECI truth over 20 orbits, separations to 50 km,
-# LEO and e = 0.74.
+# The default is an accuracy target (_accuracy.DEFAULT_ACCURACY, 1 mm). These are the
+# tolerances used where one is not calibrated (model="linear", no followers, or an
+# rtol/atol given alone): relative positions within 1 mm of an ECI truth over 20 orbits,
+# separations to 50 km, LEO and e = 0.74 (tests/test_accuracy.py).
 DEFAULT_RTOL = 1e-11
 DEFAULT_ATOL = 1e-12  # km: a 1 nm floor on each follower's position error per step
 DEFAULT_MAX_STEPS = 1_000_000
@@ -55,6 +59,9 @@ class Trajectory(eqx.Module):
     - `surface_time`: per follower, `(*N)`, the time (s) at which it first went below the
       body's surface, `inf` if it never did (see `below_surface`).
     - `leader_surface_time`: the same for the leader (scalar).
+    - `rtol`, `atol`: the tolerances the solve used (scalar arrays; atol in km): those
+      chosen for `accuracy`, or those given. Pass them back to `propagate(rtol=, atol=)`
+      to repeat the solve without calibrating.
 
     Surface crossings are found at the output times, the time interpolated linearly
     in altitude between the last output above the surface and the first below it, and
@@ -70,6 +77,8 @@ class Trajectory(eqx.Module):
     result: diffrax.RESULTS
     surface_time: Float[Array, "*N"] | None = None  # noqa: F821
     leader_surface_time: Float[Array, ""] | None = None
+    rtol: Float[Array, ""] | None = None
+    atol: Float[Array, ""] | None = None
 
     @property
     def succeeded(self):
@@ -409,8 +418,9 @@ def propagate(
     *,
     model: Literal["nonlinear", "linear"] = "nonlinear",
     body: Body = EARTH,
-    rtol: float = DEFAULT_RTOL,
-    atol: float = DEFAULT_ATOL,
+    accuracy: float | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
     solver: diffrax.AbstractSolver | None = None,
     max_steps: int = DEFAULT_MAX_STEPS,
     adjoint="reverse",
@@ -437,10 +447,28 @@ def propagate(
       follower's per-step error relative to its own separation (see `linear_stm`) and
       `atol` is unused, since a linear model has no separation scale.
     - `body`: central body constants; differentiable.
-    - `rtol`: relative accuracy of each step, 0 < rtol < 1: for the leader relative to
+    - `accuracy`: target for the worst follower's relative-position error over the run,
+      km, > 0; default 1e-6 (1 mm) when neither `rtol` nor `atol` is given. The
+      tolerances are then chosen per call: a few followers (the two widest, and the two
+      whose separation should grow most) are solved with the leader at three
+      tolerances a decade apart, the error is fitted as C * rtol^p, and rtol is set for
+      a predicted error of accuracy / 3 (rounded down to 8 values per decade,
+      1e-13 <= rtol <= 1e-5; atol = 0.1 km * rtol). Measured against an ECI truth over
+      20 orbits with separations to 50 km (LEO and e = 0.74), the worst error was 0.2
+      to 0.4 times the target for targets from 1e-7 to 1e-3 km. Targets below what
+      float64 resolves (~0.02 mm at e = 0.74 over 20 orbits) warn. The calibration
+      costs about three solves of five satellites: at N = 1 it is ~4x the main solve,
+      at thousands of followers a few percent. The chosen values are returned in
+      `Trajectory.rtol` and `.atol`; pass them back to skip the calibration. Not
+      differentiated: gradients see fixed tolerances. Nonlinear model only; an
+      error together with `rtol` or `atol`.
+    - `rtol`: set the tolerances directly instead of `accuracy` (for experts; the
+      default `atol` is then 1e-12 km, and `rtol` 1e-11 if only `atol` is given):
+      relative accuracy of each step, 0 < rtol < 1: for the leader relative to
       its orbit (r, v, h, 1 rad), for each follower relative to its initial separation
       or a fiftieth of its current one, whichever is larger. Following the current
       separation keeps highly eccentric orbits affordable from any starting point.
+      `model="linear"` uses rtol 1e-11 by default (its cost hardly depends on N).
     - `atol`: floor on each follower's per-step position error, km, >= 0 (velocities
       use the same times the mean motion); 0 only if no follower starts at the leader.
     - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
@@ -480,7 +508,8 @@ def propagate(
 
     **float32** inputs warn (`LowPrecisionWarning`, with the error to expect: ~2 % of
     the separation per orbit) and the tolerances are raised to at least rtol = 1e-5 and
-    atol = 1e-8 km, the most float32 can resolve, so the solver does not grind.
+    atol = 1e-8 km, the most float32 can resolve, so the solver does not grind (with
+    `accuracy`, these floors are used without calibrating).
 
     The solve is jit-compiled here; repeated calls with the same shapes, dtypes and
     static options do not recompile. It is differentiable in `leader0`, `rel0` and
@@ -489,7 +518,19 @@ def propagate(
     if model not in ("nonlinear", "linear"):
         raise ValueError(f"model must be 'nonlinear' or 'linear', got {model!r}")
     # Options first: all are host values, so a bad one costs no tracing or compilation.
-    rtol, atol = check_rtol(rtol), check_atol(atol)
+    if model == "linear" and accuracy is not None:
+        raise ValueError(
+            f"accuracy={accuracy!r} is for model='nonlinear' (it calibrates the nonlinear "
+            "solve); with model='linear' pass rtol (default 1e-11)"
+        )
+    accuracy, rtol, atol = resolve_tolerances(accuracy, rtol, atol, DEFAULT_RTOL, DEFAULT_ATOL)
+    if model == "linear" and accuracy is not None:
+        # The linear solve's cost hardly depends on N: its fixed default is cheap.
+        accuracy, rtol, atol = None, DEFAULT_RTOL, DEFAULT_ATOL
+    if accuracy is not None:
+        accuracy = check_accuracy(accuracy)
+    else:
+        rtol, atol = check_rtol(rtol), check_atol(atol)
     max_steps, dt0 = check_max_steps(max_steps), check_dt0(dt0)
     adjoint_ = _adjoint(adjoint)
     body = check_body(body)
@@ -504,10 +545,15 @@ def propagate(
     ts = check_times(ts)
     single = rel0.ndim == 1
     rel = rel0[None] if single else rel0
-    if model == "nonlinear" and atol == 0.0:
+    if model == "nonlinear" and accuracy is None and atol == 0.0:
         rel = _check_separation_for_zero_atol(rel)
     dtype = jnp.result_type(leader0, rel, ts)
-    rtol, atol = floor_tolerances(dtype, rtol, atol)
+    if accuracy is not None and (is_low_precision(dtype) or rel.shape[0] == 0):
+        # float32 resolves nothing tighter than its floors, which are then the choice;
+        # with no followers there is no error to target.
+        accuracy, rtol, atol = None, DEFAULT_RTOL, DEFAULT_ATOL
+    if accuracy is None:
+        rtol, atol = floor_tolerances(dtype, rtol, atol)
     # Casting also drops weak types, which would otherwise give filter_jit a new
     # signature; arrays that are already strongly typed in `dtype` skip the dispatch.
     leader0, rel, ts = (
@@ -535,6 +581,23 @@ def propagate(
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             with _in_graph_checks_off(host_checked):
+                if accuracy is not None:
+                    chosen = choose_tolerances(
+                        _solve_nonlinear, leader0, rel, ts, body, solver, max_steps, dt0,
+                        disturbance, accuracy, host_checked,
+                    )
+                    rtol, atol = chosen.rtol, chosen.atol
+                    if host_checked and float(rtol) <= RTOL_MIN * (1 + 1e-6):
+                        warnings.warn(
+                            f"propagate: accuracy={accuracy:g} km needs rtol below "
+                            f"{RTOL_MIN:g}, where float64 round-off takes over; using rtol "
+                            f"{RTOL_MIN:g}, which may not reach the target "
+                            f"(predicted {float(chosen.predicted_error):.3g} km).",
+                            stacklevel=2,
+                        )
+                # Arrays, not Python floats (static in filter_jit): one compiled solve
+                # serves every tolerance.
+                rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
                     leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_,
                     throw and not host_checked, meter, dt0, bool(step_to_outputs),
@@ -544,7 +607,8 @@ def propagate(
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
     if single:
         relative, t_f = relative[:, 0], t_f[0]
-    traj = Trajectory(ts_out, leader, relative, num_steps, result, t_f, t_l)
+    rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
+    traj = Trajectory(ts_out, leader, relative, num_steps, result, t_f, t_l, rtol, atol)
     if throw:
         traj = _raise_if_below_surface(traj, body)
     return traj

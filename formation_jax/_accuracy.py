@@ -1,0 +1,247 @@
+"""Tolerances chosen from an accuracy target, by calibrating on a few followers.
+
+`propagate(..., accuracy=a)` asks for the worst follower's relative-position error over
+the run to be at most `a` km. How much error a given `rtol` leaves depends on the orbit
+(at the same rtol, e = 0.74 loses ~100x more than LEO), the separations, the length of
+the run and how the followers move, so no fixed formula serves. The error of an
+adaptive Dopri8 solve does scale close to a power of rtol, err ~ C rtol^p with p near
+0.9, so C and p are measured: a few followers, those likely to carry the largest
+errors, are solved with the leader at three tolerances a decade apart, the two looser
+solves are differenced against the tightest, and the fit is solved for the rtol whose
+predicted error is the target over a safety factor.
+
+The calibration is one compiled program whatever N, the target and the tolerances are:
+the followers are padded to `CAL_FOLLOWERS`, the output grid has `CAL_TIMES` points,
+and the tolerances enter as arrays (the solve is an `eqx.filter_jit`, where a Python
+float would be a static argument and each new value a new compilation).
+"""
+
+import functools
+import math
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._validate import _number
+
+DEFAULT_ACCURACY = 1e-6  # km: 1 mm
+# km: atol = ATOL_PER_RTOL * rtol, today's default ratio (1e-12 / 1e-11): a follower
+# closer than 100 m is controlled as if it were 100 m away, so a follower at the leader
+# costs no steps, and its absolute error stays below a 100 m follower's.
+ATOL_PER_RTOL = 0.1
+CAL_FOLLOWERS = 4
+# Output times of the calibration: a few spread over the run, and most in its last orbit
+# at equal steps of true anomaly. Errors grow over a run, and on an eccentric orbit the
+# LVLH position error peaks in the short perigee pass: at e = 0.74, 32 times evenly
+# spread over 20 orbits saw 0.6x the worst error at the 97 outputs of the test.
+CAL_SPREAD = 8
+CAL_LAST_ORBIT = 24
+CAL_TIMES = CAL_SPREAD + CAL_LAST_ORBIT
+# Predicted worst error = accuracy / SAFETY: the fit is made on a handful of followers
+# at 32 times and the error is not exactly a power law (see tests/test_accuracy_target.py
+# and benchmarks/bench_accuracy.py for the margins measured).
+SAFETY = 3.0
+PROBE_RATIO = 10.0
+# Range of the chosen rtol: below 1e-13 float64 round-off dominates the step error;
+# above 1e-5 Dopri8's error estimate is no longer reliable enough to extrapolate from.
+RTOL_MIN = 1e-13
+RTOL_MAX = 1e-5
+# Chosen rtols are rounded down to 8 values per decade: a tiny change in the inputs
+# (a finite difference, a Monte Carlo draw) then rarely changes the tolerance, and
+# with it the step pattern; it costs at most 1.33x in rtol (~4 % in steps).
+_GRID_PER_DECADE = 8
+
+
+class Tolerances(eqx.Module):
+    """Tolerances chosen for an accuracy target (arrays, so traced values work).
+
+    - `rtol`, `atol`: the chosen tolerances (atol in km).
+    - `predicted_error`: the calibration's predicted worst position error, km, at the
+      chosen (rounded) rtol.
+    """
+
+    rtol: Float[Array, ""]
+    atol: Float[Array, ""]
+    predicted_error: Float[Array, ""]
+
+
+def check_accuracy(accuracy, name: str = "accuracy") -> float:
+    """`accuracy` as a finite float > 0 (km)."""
+    v = _number(accuracy, name)
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{name} must be a finite number > 0 km, got {v:.10g}")
+    return v
+
+
+def resolve_tolerances(accuracy, rtol, atol, default_rtol, default_atol):
+    """Which rule applies: returns `(accuracy, rtol, atol)` with exactly one of
+    `accuracy` or the pair `(rtol, atol)` set (the other None)."""
+    if accuracy is not None and (rtol is not None or atol is not None):
+        given = ", ".join(
+            f"{n}={v!r}" for n, v in (("rtol", rtol), ("atol", atol)) if v is not None
+        )
+        raise ValueError(
+            f"pass either accuracy or rtol/atol, not both: got accuracy={accuracy!r} and "
+            f"{given} (accuracy chooses rtol and atol itself)"
+        )
+    if rtol is None and atol is None:
+        return DEFAULT_ACCURACY if accuracy is None else accuracy, None, None
+    return None, default_rtol if rtol is None else rtol, default_atol if atol is None else atol
+
+
+def calibration_followers(leader0, rel, t0, t1, body):
+    """Indices `(CAL_FOLLOWERS,)` of the followers to calibrate on: the two widest at t0,
+    then those whose separation is estimated to grow the most over the run (two-body
+    energy difference -> semi-major axis offset -> along-track drift 1.5 n da t). With
+    fewer followers, all of them, repeated."""
+    n = rel.shape[0]
+    if n <= CAL_FOLLOWERS:
+        return jnp.arange(CAL_FOLLOWERS) % n
+    r, vx, h = leader0[0], leader0[1], leader0[2]
+    x, y, z, dx, dy, dz = (rel[:, k] for k in range(6))
+    w_z = h / r**2
+    # Follower's ECI velocity in LVLH axes (the small out-of-plane frame rate is left
+    # out: this only ranks followers).
+    v_f2 = (vx + dx - w_z * y) ** 2 + (h / r + dy + w_z * x) ** 2 + dz**2
+    r_f = jnp.sqrt((r + x) ** 2 + y**2 + z**2)
+    energy_l = 0.5 * (vx**2 + (h / r) ** 2) - body.mu / r
+    d_energy = 0.5 * (v_f2 - vx**2 - (h / r) ** 2) - body.mu * (1 / r_f - 1 / r)
+    a = -body.mu / (2 * energy_l)
+    mean_motion = jnp.sqrt(body.mu / a**3)
+    drift = 1.5 * mean_motion * jnp.abs(2 * a**2 * d_energy / body.mu) * (t1 - t0)
+    sep0 = jnp.sqrt(x**2 + y**2 + z**2)
+    n_widest = CAL_FOLLOWERS // 2
+    _, widest = jax.lax.top_k(sep0, n_widest)
+    growth = (sep0 + drift).at[widest].set(-jnp.inf)
+    _, growing = jax.lax.top_k(growth, CAL_FOLLOWERS - n_widest)
+    return jnp.concatenate([widest, growing])
+
+
+# Compiled per N, but tiny; the calibration solve itself sees CAL_FOLLOWERS only.
+_select = jax.jit(calibration_followers)
+
+
+def _subset_disturbance(disturbance, idx):
+    if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
+        return disturbance
+    followers = jax.tree_util.tree_map_with_path(
+        lambda p, x: x[idx] if disturbance._batched(p, x) else x, disturbance.followers
+    )
+    return eqx.tree_at(lambda d: d.followers, disturbance, followers)
+
+
+def fit_rtol(rtols, errors, accuracy, safety=SAFETY):
+    """rtol for `accuracy` from errors `(2,)` measured at the looser two of `rtols` (3,)
+    (a decade apart, each differenced against the tightest). Returns (rtol, predicted
+    error at that rtol)."""
+    e_a, e_b = errors[0], errors[1]
+    q = rtols[0] / rtols[1]
+    # Both are differences from the tightest solve, whose own error is q^-2p of the
+    # loosest's: with errors of one sign (the worst case), e_a = E_a (1 - q^-2p) and
+    # e_b = E_b (1 - q^-p) for E = C rtol^p, so e_a / e_b = q^p + 1.
+    ok = (e_b > 0) & (e_a > 2 * e_b)
+    p = jnp.where(ok, jnp.log(jnp.where(ok, e_a / e_b - 1, q)) / jnp.log(q), 1.0)
+    p = jnp.clip(p, 0.5, 1.5)
+    c_b = e_b / (1 - q**-p)
+    target = accuracy / safety
+    rtol = jnp.where(c_b > 0, rtols[1] * (target / jnp.where(c_b > 0, c_b, 1.0)) ** (1 / p),
+                     RTOL_MAX)
+    rtol = jnp.clip(rtol, RTOL_MIN, RTOL_MAX)
+    rtol = 10 ** (jnp.floor(_GRID_PER_DECADE * jnp.log10(rtol) + 1e-9) / _GRID_PER_DECADE)
+    rtol = jnp.clip(rtol, RTOL_MIN, RTOL_MAX)
+    return rtol, c_b * (rtol / rtols[1]) ** p
+
+
+def probe_rtols(leader0, sep_max, t0, t1, accuracy, body):
+    """Three probe tolerances a decade apart, the loosest at 3x the LEO rule of thumb
+    err ~ 0.36 rtol * separation * orbits, so that LEO answers fall between the probes
+    and eccentric ones (up to ~100x tighter) near the tightest."""
+    r, vx, h = leader0[0], leader0[1], leader0[2]
+    a = -body.mu / (2 * (0.5 * (vx**2 + (h / r) ** 2) - body.mu / r))
+    orbits = jnp.maximum((t1 - t0) * jnp.sqrt(body.mu / a**3) / (2 * jnp.pi), 1.0)
+    guess = accuracy / (0.36 * jnp.maximum(sep_max, ATOL_PER_RTOL) * orbits)
+    loosest = jnp.clip(3 * guess, RTOL_MIN * PROBE_RATIO**2, RTOL_MAX)
+    return loosest / jnp.array([1.0, PROBE_RATIO, PROBE_RATIO**2], dtype=loosest.dtype)
+
+
+def _orbit(leader0, body):
+    r, vx, h = leader0[0], leader0[1], leader0[2]
+    p = h**2 / body.mu
+    e_cos, e_sin = p / r - 1, vx * h / body.mu
+    e = jnp.hypot(e_cos, e_sin)
+    a = p / (1 - e**2)
+    return e, jnp.arctan2(e_sin, e_cos), jnp.sqrt(body.mu / a**3)
+
+
+def _mean_anomaly(nu, e):
+    big_e = 2 * jnp.arctan2(jnp.sqrt(1 - e) * jnp.sin(nu / 2), jnp.sqrt(1 + e) * jnp.cos(nu / 2))
+    return big_e - e * jnp.sin(big_e)
+
+
+def calibration_times(leader0, t0, t1, body):
+    """`(CAL_TIMES,)` sorted times in [t0, t1]: `CAL_SPREAD` evenly over the run (the
+    last at t1), and `CAL_LAST_ORBIT` over its last orbit (the whole run if shorter) at
+    equal steps of the leader's osculating true anomaly at t0, which bunches them in
+    time where the orbit is fastest."""
+    e, nu0, n = _orbit(leader0, body)
+    period = 2 * jnp.pi / n
+    start = jnp.maximum(t0, t1 - period)
+    m_start = _mean_anomaly(nu0, e) + n * (start - t0)
+    # True anomaly at `start` (Kepler's equation by Newton from M; e < 1).
+    big_e = m_start + e * jnp.sin(m_start)
+    for _ in range(8):
+        big_e = big_e - (big_e - e * jnp.sin(big_e) - m_start) / (1 - e * jnp.cos(big_e))
+    nu_start = 2 * jnp.arctan2(jnp.sqrt(1 + e) * jnp.sin(big_e / 2),
+                               jnp.sqrt(1 - e) * jnp.cos(big_e / 2))
+    k = (jnp.arange(CAL_LAST_ORBIT, dtype=leader0.dtype) + 0.5) / CAL_LAST_ORBIT
+    m_k = _mean_anomaly(nu_start + 2 * jnp.pi * k, e)
+    dt = jnp.mod(m_k - m_start, 2 * jnp.pi) / n  # in [0, period)
+    last = start + dt * jnp.minimum(1.0, (t1 - start) / period)
+    spread = t0 + (t1 - t0) * jnp.arange(1, CAL_SPREAD + 1, dtype=leader0.dtype) / CAL_SPREAD
+    return jnp.sort(jnp.concatenate([spread, jnp.clip(last, t0, t1)]))
+
+
+@eqx.filter_jit
+def _calibrate(solve, leader0, rel_cal, t0, t1, body, solver, max_steps, dt0, disturbance,
+               accuracy, host_checked):
+    dtype = rel_cal.dtype
+    ts = jnp.concatenate([t0[None], calibration_times(leader0, t0, t1, body)]).astype(dtype)
+    sep_max = jnp.max(jnp.linalg.norm(rel_cal[:, :3], axis=-1))
+    rtols = probe_rtols(leader0, sep_max, t0, t1, accuracy, body)
+
+    def one(rtol):
+        # The user's adjoint does not matter: nothing is differentiated through here.
+        _, _, rel, _, result, _ = solve(
+            leader0, rel_cal, ts, body, rtol, ATOL_PER_RTOL * rtol, solver, max_steps,
+            diffrax.RecursiveCheckpointAdjoint(), False, diffrax.NoProgressMeter(), dt0,
+            True, disturbance, host_checked,
+        )
+        return rel[..., :3], result == diffrax.RESULTS.successful
+
+    pos, ok = jax.lax.map(one, rtols)
+    errors = jnp.max(jnp.linalg.norm(pos[:2] - pos[2], axis=-1), axis=(1, 2))
+    rtol, predicted = fit_rtol(rtols, errors, accuracy)
+    # A failed calibration solve (max_steps) is left to the main solve to report; the
+    # tolerance falls back to the tightest probe.
+    rtol = jnp.where(jnp.all(ok), rtol, rtols[2])
+    predicted = jnp.where(jnp.all(ok), predicted, jnp.nan)
+    return Tolerances(rtol, ATOL_PER_RTOL * rtol, predicted)
+
+
+def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, disturbance,
+                      accuracy, host_checked=False) -> Tolerances:
+    """Tolerances for `propagate(..., accuracy=)`: `rel` (N, 6) with N >= 1, `solve`
+    the nonlinear formation solve (`_propagate._solve_nonlinear`, passed in so that this
+    module does not import propagate's). Not differentiated: the inputs are cut from
+    the graph, so gradients of a propagation see fixed tolerances."""
+    stop = functools.partial(jax.tree.map, lambda x: jax.lax.stop_gradient(x)
+                             if eqx.is_array(x) else x)
+    t0, t1 = ts[0], ts[-1]
+    leader0, rel, t0, t1, body = stop((leader0, rel, t0, t1, body))
+    idx = _select(leader0, rel, t0, t1, body)
+    disturbance = stop(_subset_disturbance(disturbance, idx))
+    return _calibrate(solve, leader0, rel[idx], t0, t1, body, solver, max_steps, dt0,
+                      disturbance, jnp.asarray(accuracy, rel.dtype), host_checked)
