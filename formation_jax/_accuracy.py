@@ -10,8 +10,8 @@ errors, are solved with the leader at three tolerances a decade apart, the two l
 solves are differenced against the tightest, and the fit is solved for the rtol whose
 predicted error is the target over a safety factor.
 
-The calibration is one compiled program whatever N, the target and the tolerances are:
-the followers are padded to `CAL_FOLLOWERS`, the output grid has `CAL_TIMES` points,
+The calibration is one compiled program whatever N, T, the target and the tolerances
+are: the followers are padded to `CAL_FOLLOWERS`, the output times to `CAL_TIMES`,
 and the tolerances enter as arrays (the solve is an `eqx.filter_jit`, where a Python
 float would be a static argument and each new value a new compilation).
 """
@@ -33,13 +33,12 @@ DEFAULT_ACCURACY = 1e-6  # km: 1 mm
 # costs no steps, and its absolute error stays below a 100 m follower's.
 ATOL_PER_RTOL = 0.1
 CAL_FOLLOWERS = 4
-# Output times of the calibration: a few spread over the run, and most in its last orbit
-# at equal steps of true anomaly. Errors grow over a run, and on an eccentric orbit the
-# LVLH position error peaks in the short perigee pass: at e = 0.74, 32 times evenly
-# spread over 20 orbits saw 0.6x the worst error at the 97 outputs of the test.
-CAL_SPREAD = 8
-CAL_LAST_ORBIT = 24
-CAL_TIMES = CAL_SPREAD + CAL_LAST_ORBIT
+# Output times of the calibration: the user's own, padded (with repeats of the last) or
+# thinned to this fixed count. Steps end on the output times, so the outputs shape the
+# step pattern and with it the error: calibrated on 33 times of its own (a few over the
+# run, most in the last orbit), a drifting formation with 81 outputs over 10 orbits
+# showed errors 4-7x larger than predicted; the errors the user sees are at ts.
+CAL_TIMES = 128
 # Predicted worst error = accuracy / SAFETY: the fit is made on a handful of followers
 # at 32 times and the error is not exactly a power law (see tests/test_accuracy_target.py
 # and benchmarks/bench_accuracy.py for the margins measured).
@@ -167,50 +166,21 @@ def probe_rtols(leader0, sep_max, t0, t1, accuracy, body):
     return loosest / jnp.array([1.0, PROBE_RATIO, PROBE_RATIO**2], dtype=loosest.dtype)
 
 
-def _orbit(leader0, body):
-    r, vx, h = leader0[0], leader0[1], leader0[2]
-    p = h**2 / body.mu
-    e_cos, e_sin = p / r - 1, vx * h / body.mu
-    e = jnp.hypot(e_cos, e_sin)
-    a = p / (1 - e**2)
-    return e, jnp.arctan2(e_sin, e_cos), jnp.sqrt(body.mu / a**3)
-
-
-def _mean_anomaly(nu, e):
-    big_e = 2 * jnp.arctan2(jnp.sqrt(1 - e) * jnp.sin(nu / 2), jnp.sqrt(1 + e) * jnp.cos(nu / 2))
-    return big_e - e * jnp.sin(big_e)
-
-
-def calibration_times(leader0, t0, t1, body):
-    """`(CAL_TIMES,)` sorted times in [t0, t1]: `CAL_SPREAD` evenly over the run (the
-    last at t1), and `CAL_LAST_ORBIT` over its last orbit (the whole run if shorter) at
-    equal steps of the leader's osculating true anomaly at t0, which bunches them in
-    time where the orbit is fastest."""
-    e, nu0, n = _orbit(leader0, body)
-    period = 2 * jnp.pi / n
-    start = jnp.maximum(t0, t1 - period)
-    m_start = _mean_anomaly(nu0, e) + n * (start - t0)
-    # True anomaly at `start` (Kepler's equation by Newton from M; e < 1).
-    big_e = m_start + e * jnp.sin(m_start)
-    for _ in range(8):
-        big_e = big_e - (big_e - e * jnp.sin(big_e) - m_start) / (1 - e * jnp.cos(big_e))
-    nu_start = 2 * jnp.arctan2(jnp.sqrt(1 + e) * jnp.sin(big_e / 2),
-                               jnp.sqrt(1 - e) * jnp.cos(big_e / 2))
-    k = (jnp.arange(CAL_LAST_ORBIT, dtype=leader0.dtype) + 0.5) / CAL_LAST_ORBIT
-    m_k = _mean_anomaly(nu_start + 2 * jnp.pi * k, e)
-    dt = jnp.mod(m_k - m_start, 2 * jnp.pi) / n  # in [0, period)
-    last = start + dt * jnp.minimum(1.0, (t1 - start) / period)
-    spread = t0 + (t1 - t0) * jnp.arange(1, CAL_SPREAD + 1, dtype=leader0.dtype) / CAL_SPREAD
-    return jnp.sort(jnp.concatenate([spread, jnp.clip(last, t0, t1)]))
+def calibration_times(ts):
+    """`(CAL_TIMES,)` non-decreasing times from the output times `ts` (T,): all of them,
+    then `ts[-1]` repeated, or for T > CAL_TIMES an evenly spaced selection with both
+    ends."""
+    n = ts.shape[0]
+    if n <= CAL_TIMES:
+        return jnp.concatenate([ts, jnp.broadcast_to(ts[-1], (CAL_TIMES - n,))])
+    return ts[jnp.round(jnp.linspace(0, n - 1, CAL_TIMES)).astype(int)]
 
 
 @eqx.filter_jit
-def _calibrate(solve, leader0, rel_cal, t0, t1, body, solver, max_steps, dt0, disturbance,
+def _calibrate(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, disturbance,
                accuracy, host_checked):
-    dtype = rel_cal.dtype
-    ts = jnp.concatenate([t0[None], calibration_times(leader0, t0, t1, body)]).astype(dtype)
     sep_max = jnp.max(jnp.linalg.norm(rel_cal[:, :3], axis=-1))
-    rtols = probe_rtols(leader0, sep_max, t0, t1, accuracy, body)
+    rtols = probe_rtols(leader0, sep_max, ts[0], ts[-1], accuracy, body)
 
     def one(rtol):
         # The user's adjoint does not matter: nothing is differentiated through here.
@@ -239,9 +209,8 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
     the graph, so gradients of a propagation see fixed tolerances."""
     stop = functools.partial(jax.tree.map, lambda x: jax.lax.stop_gradient(x)
                              if eqx.is_array(x) else x)
-    t0, t1 = ts[0], ts[-1]
-    leader0, rel, t0, t1, body = stop((leader0, rel, t0, t1, body))
-    idx = _select(leader0, rel, t0, t1, body)
+    leader0, rel, ts, body = stop((leader0, rel, ts, body))
+    idx = _select(leader0, rel, ts[0], ts[-1], body)
     disturbance = stop(_subset_disturbance(disturbance, idx))
-    return _calibrate(solve, leader0, rel[idx], t0, t1, body, solver, max_steps, dt0,
-                      disturbance, jnp.asarray(accuracy, rel.dtype), host_checked)
+    return _calibrate(solve, leader0, rel[idx], calibration_times(ts), body, solver, max_steps,
+                      dt0, disturbance, jnp.asarray(accuracy, rel.dtype), host_checked)

@@ -171,8 +171,12 @@ def test_under_jit_vmap_and_grad():
     np.testing.assert_allclose(jitted.relative, eager.relative, rtol=0, atol=1e-12)
     batched = jax.vmap(lambda s: fj.propagate(leader0, rel0 * s, ts))(jnp.array([1.0, 3.0]))
     assert batched.rtol.shape == (2,)
-    assert float(batched.rtol[0]) == float(eager.rtol)
-    assert float(batched.rtol[1]) < float(eager.rtol)  # wider formation, tighter rtol
+    # Batched, the calibration's solves agree with the eager ones to their integration
+    # error, not to round-off (as any vmapped solve at loose tolerances), which can move
+    # the choice by one step of the rounding grid (10^(1/8)).
+    ratio = float(batched.rtol[0]) / float(eager.rtol)
+    assert 10 ** (-1 / 8) * (1 - 1e-9) <= ratio <= 10 ** (1 / 8) * (1 + 1e-9)
+    assert float(batched.rtol[1]) < float(batched.rtol[0])  # wider formation, tighter rtol
     rtol, atol = float(eager.rtol), float(eager.atol)
 
     def cost(r, **kw):

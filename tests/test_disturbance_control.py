@@ -89,8 +89,9 @@ def test_stm_takes_a_disturbance():
     eps = 1e-4
     for j in (0, 4):
         dz = jnp.zeros_like(rel0).at[0, j].set(eps * (1e-2 if j >= 3 else 1.0))
-        plus = fj.propagate(leader0, rel0 + dz, ts, disturbance=d).relative
-        minus = fj.propagate(leader0, rel0 - dz, ts, disturbance=d).relative
+        # stm's own default tolerances: finite differences at the same step control.
+        plus = fj.propagate(leader0, rel0 + dz, ts, disturbance=d, rtol=1e-11, atol=1e-12).relative
+        minus = fj.propagate(leader0, rel0 - dz, ts, disturbance=d, rtol=1e-11, atol=1e-12).relative
         fd = (plus - minus)[-1, 0] / (2 * dz[0, j])
         np.testing.assert_allclose(np.asarray(st.rel_rel[-1, 0, :, j]), np.asarray(fd),
                                    rtol=1e-5, atol=1e-7 * np.abs(fd).max())

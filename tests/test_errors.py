@@ -610,7 +610,9 @@ def test_very_eccentric_orbit_from_perigee_or_apogee(nu):
     rel0 = fj.relative_from_eci(r_l, v_l, r_f, v_f)
     period = 2 * np.pi * np.sqrt(a**3 / ref.MU)
     ts = np.linspace(0.0, period, 9)
-    traj = fj.propagate(leader0, rel0, ts, max_steps=20_000)
+    # Fixed tolerances: this checks the step control's scales. (At the default accuracy
+    # target the calibration at e = 0.999 asks for rtol 1e-13, beyond 20,000 steps.)
+    traj = fj.propagate(leader0, rel0, ts, max_steps=20_000, rtol=1e-11, atol=1e-12)
     assert int(traj.num_steps) < 5_000
     truth = ref.relative_truth(r_l, v_l, r_f, v_f, ts, rtol=3e-14)
     sep = np.linalg.norm(truth[..., :3], axis=-1)

@@ -19,12 +19,14 @@ SEPS = (0.1, 1.0, 10.0, 50.0, 50.0, 50.0)
 )
 def eci_trajectory(request):
     """ECI states (T, 1 + N, 3) of leader and followers over 20 orbits, as propagated by
-    the library at default tolerances."""
+    the library at rtol 1e-11 (the invariants are checked to 1e-12 relative, far below
+    what the default 1 mm accuracy target needs)."""
     a, e, inc = request.param
     r_l, v_l = ref.kepler_to_eci(a, e, np.radians(inc), 0.4, 2.0, 0.3)
     r_f, v_f = ref.bounded_followers(r_l, v_l, SEPS, seed=5)
     ts = np.linspace(0.0, 20 * 2 * np.pi * np.sqrt(a**3 / ref.MU), 97)
-    traj = fj.propagate(fj.leader_from_eci(r_l, v_l), fj.relative_from_eci(r_l, v_l, r_f, v_f), ts)
+    traj = fj.propagate(fj.leader_from_eci(r_l, v_l), fj.relative_from_eci(r_l, v_l, r_f, v_f), ts,
+                        rtol=1e-11, atol=1e-12)
     rl, vl = fj.eci_from_leader(traj.leader)
     rf, vf = traj.follower_eci()
     r = np.concatenate([np.asarray(rl)[:, None], np.asarray(rf)], axis=1)

@@ -191,7 +191,7 @@ def test_linear_trajectory_shapes_and_leader(leo):
     assert many.relative.shape == (T, N, 6)
     np.testing.assert_allclose(many.relative[:, 1], 2 * one.relative, rtol=1e-14, atol=1e-20)
     # The leader is the same J2 leader that the nonlinear model propagates.
-    non = fj.propagate(leader0, some_followers(0.1, 1e-3), ts)
+    non = fj.propagate(leader0, some_followers(0.1, 1e-3), ts, rtol=1e-11)  # the linear rtol
     np.testing.assert_allclose(one.leader[:, 0], non.leader[:, 0], rtol=1e-10)
     np.testing.assert_allclose(one.leader[:, 2:], non.leader[:, 2:], rtol=1e-10)
     assert bool(one.succeeded)

@@ -33,7 +33,10 @@ def _body(**changes):
 
 
 def _prop(leader0=LEADER0, rel0=REL0, body=None):
-    tr = fj.propagate(leader0, rel0, TS, body=_body() if body is None else body)
+    # At the tolerances of stm / body_sensitivity / trajectory_value_and_grad (their
+    # default rtol 1e-11), so that finite differences and values compare like with like.
+    tr = fj.propagate(leader0, rel0, TS, body=_body() if body is None else body,
+                      rtol=1e-11, atol=1e-12)
     return np.asarray(tr.leader), np.asarray(tr.relative)
 
 

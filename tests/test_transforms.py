@@ -96,8 +96,10 @@ def test_propagate_under_user_jit_equals_eager_call():
 def test_vmap_over_followers_equals_loop():
     leader0 = _leader()
 
+    # Fixed tight tolerances: at looser ones (e.g. those the default accuracy target
+    # chooses) vmap and loop agree to the integration error, not to round-off.
     def one(rel):
-        return fj.propagate(leader0, rel, TS).relative  # (T, 6)
+        return fj.propagate(leader0, rel, TS, rtol=1e-11, atol=1e-12).relative  # (T, 6)
 
     vmapped = jax.vmap(one)(REL0)
     looped = jnp.stack([one(rel) for rel in REL0])
@@ -107,15 +109,18 @@ def test_vmap_over_followers_equals_loop():
         assert np.abs(np.asarray(vmapped[k] - looped[k])[:, :3]).max() < 1e-12 * sep
     # One batched call shares its steps between followers, so it differs from the loop by
     # the integration error only (far below the 1 mm budget).
-    batched = fj.propagate(leader0, REL0, TS).relative  # (T, N, 6)
+    batched = fj.propagate(leader0, REL0, TS, rtol=1e-11, atol=1e-12).relative  # (T, N, 6)
+    # At the default accuracy target each vmapped follower chooses the rtol it would alone.
+    rtols = jax.vmap(lambda rel: fj.propagate(leader0, rel, TS).rtol)(REL0)
+    assert [float(r) for r in rtols] == [float(fj.propagate(leader0, r, TS).rtol) for r in REL0]
     assert np.abs(np.asarray(batched - jnp.moveaxis(looped, 0, 1))[..., :3]).max() < 1e-9
 
 
 def test_vmap_over_scenarios_equals_loop():
     leaders = jnp.stack([_leader(), _leader(e=0.04, inc=1.7, nu=2.0), _leader(e=0.0, inc=0.02)])
 
-    def one(leader0):
-        return fj.propagate(leader0, REL0, TS).relative
+    def one(leader0):  # fixed tolerances: see test_vmap_over_followers_equals_loop
+        return fj.propagate(leader0, REL0, TS, rtol=1e-11, atol=1e-12).relative
 
     vmapped = jax.vmap(one)(leaders)
     for k in range(len(leaders)):
