@@ -157,7 +157,7 @@ def predict_covariance(
     if leader_cov is None and rel_cov is None:
         raise ValueError("give leader_cov and/or rel_cov")
     options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
-                             max_steps=max_steps, dt0=dt0)
+                             max_steps=max_steps, dt0=dt0).fixed_tolerances()
     # Values first, so that a bad covariance costs no solve.
     for cov, name in ((leader_cov, "leader_cov"), (rel_cov, "rel_cov")):
         if cov is not None:

@@ -297,7 +297,9 @@ def design_bounded(
         options = _LOOP_OPTIONS
     options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
                              max_steps=max_steps, dt0=dt0)
-    options = options.replace(adjoint="forward", step_to_outputs=False, progress_meter=None)
+    options = options.fixed_tolerances().replace(
+        adjoint="forward", step_to_outputs=False, progress_meter=None
+    )
     if guess not in _METHODS:
         raise ValueError(f"guess must be one of {_METHODS}, got {guess!r}")
     _check_design_args(n_orbits, samples_per_orbit, max_iterations, check_factor)

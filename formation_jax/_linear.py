@@ -20,7 +20,6 @@ from ._solver import (
     UNSET,
     SolverOptions,
     leader_error_scale,
-    reject_accuracy,
     solver_options,
     step_controller,
 )
@@ -219,7 +218,7 @@ def linear_stm(
         options, rtol=rtol, solver=solver, max_steps=max_steps, adjoint=adjoint,
         progress_meter=progress_meter, dt0=dt0, step_to_outputs=step_to_outputs,
     )
-    reject_accuracy(options, "linear_stm")
+    options = options.fixed_tolerances()
     rtol, max_steps, dt0 = options.rtol, options.max_steps, options.dt0
     adjoint, progress_meter = options.diffrax_adjoint(), options.progress_meter
     body = check_body(body)

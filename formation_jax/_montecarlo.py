@@ -20,14 +20,15 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
+from ._accuracy import check_accuracy, choose_tolerances, resolve_tolerances
 from ._body import EARTH, Body, check_body
-from ._disturbance import check_disturbance
 from ._distributed import global_mesh
+from ._disturbance import check_disturbance
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
-from ._propagate import check_relative, propagate
-from ._solver import UNSET, SolverOptions, solver_options
-from ._validate import check_times
+from ._propagate import _in_graph_checks_off, _solve_nonlinear, check_relative, propagate
+from ._solver import DEFAULT_ATOL, DEFAULT_RTOL, UNSET, SolverOptions, solver_options
+from ._validate import check_times, floor_tolerances, is_low_precision
 
 # Failure codes are bit flags: one sample may fail for several reasons.
 FAIL_INPUT = 1
@@ -196,6 +197,19 @@ def _check_sampler(sampler, key, rel_shape):
             f"sampler(key, index) must return (leader (6,), rel ({n}, 6)), matching rel0; "
             f"got shapes {leader_shape} and {rel_out}"
         )
+
+
+def _nominal_tolerances(leader0, rel0, ts, body, options, accuracy):
+    """rtol, atol for `accuracy`, calibrated on the nominal formation (as `propagate`)."""
+    if is_low_precision(leader0.dtype):
+        return floor_tolerances(leader0.dtype, DEFAULT_RTOL, DEFAULT_ATOL)
+    solver = options["solver"]
+    with _in_graph_checks_off(True):
+        chosen = choose_tolerances(
+            _solve_nonlinear, leader0, rel0, ts, body, solver, options["max_steps"],
+            options["dt0"], options.get("disturbance"), accuracy, True,
+        )
+    return float(chosen.rtol), float(chosen.atol)
 
 
 # ---------------------------------------------------------------------- per sample
@@ -554,6 +568,7 @@ def monte_carlo(
     devices=None,
     progress: bool = True,
     options: SolverOptions | None = None,
+    accuracy: float | None = UNSET,
     rtol: float = UNSET,
     atol: float = UNSET,
     solver: diffrax.AbstractSolver | None = UNSET,
@@ -584,7 +599,12 @@ def monte_carlo(
     - `devices`: devices to shard the sample axis over; default `jax.devices()`.
     - `progress`: show a tqdm bar over chunks.
     - solver options and `disturbance` as `propagate` (the same disturbance for every
-      sample).
+      sample). `accuracy` (km, default 1e-6 when neither `rtol` nor `atol` is given)
+      is calibrated once, on the nominal formation, and the chosen tolerances are used
+      for every sample (`MonteCarloResult` does not carry them; call
+      `propagate(leader0, rel0, ts)` and read `Trajectory.rtol` to see them). For
+      dispersions that widen the formation well beyond the nominal's separations, pass
+      a tighter `accuracy` or `rtol`.
 
     **Solver options:** `options`, a `SolverOptions` (default `SolverOptions()`); each
     of the keywords `rtol`, `atol`, `solver`, `max_steps`, `dt0` that is given replaces
@@ -622,8 +642,12 @@ def monte_carlo(
 
     **Returns:** a `MonteCarloResult`.
     """
-    options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
+    options = solver_options(options, accuracy=accuracy, rtol=rtol, atol=atol, solver=solver,
                              max_steps=max_steps, dt0=dt0)
+    accuracy, rtol, atol = resolve_tolerances(options.accuracy, options.rtol, options.atol,
+                                              DEFAULT_RTOL, DEFAULT_ATOL)
+    if accuracy is not None:
+        accuracy = check_accuracy(accuracy)
     body = check_body(body)
     leader0 = jnp.asarray(leader0)
     if leader0.shape != (6,):
@@ -656,10 +680,18 @@ def monte_carlo(
     leader0, rel0, ts = (x.astype(dtype) for x in (leader0, rel0, ts))
     body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
     # The samples are vmapped: no per-sample progress meter.
-    options = dict(options=options.replace(progress_meter=None))
+    solver_opts = options.replace(progress_meter=None, accuracy=None)
+    options = dict(solver=solver_opts.solver, max_steps=solver_opts.max_steps,
+                   dt0=solver_opts.dt0)
     if disturbance is not None:
         span = (float(ts[0]), float(ts[-1]))
         options["disturbance"] = check_disturbance(disturbance, rel0.shape[0], span)
+    if accuracy is not None:
+        rtol, atol = _nominal_tolerances(leader0, rel0, ts, body, options, accuracy)
+    disturbance_ = options.pop("disturbance", None)
+    options = dict(options=solver_opts.replace(rtol=float(rtol), atol=float(atol)))
+    if disturbance_ is not None:
+        options["disturbance"] = disturbance_
     mesh = global_mesh("samples", devices)
     n_dev = mesh.devices.size
     n_samples = int(n_samples)

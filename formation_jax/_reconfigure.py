@@ -164,7 +164,7 @@ def reconfigure(
     if int(n_segments) != n_segments or n_segments < 3:
         raise ValueError(f"n_segments must be an integer >= 3, got {n_segments!r}")
     n_segments = int(n_segments)
-    options = dict(options=solver_options(options, rtol=rtol, atol=atol))
+    options = dict(options=solver_options(options, rtol=rtol, atol=atol).fixed_tolerances())
     grid = jnp.linspace(0.0, float(duration), n_segments + 1, dtype=leader0.dtype)
     ends = grid[jnp.array([0, -1])]
     target = propagate(leader0, rel_target, ends, body=body, **options).relative[-1]

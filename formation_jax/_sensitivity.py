@@ -112,7 +112,7 @@ def _propagate_kwargs(options, rtol, atol, solver, max_steps, dt0):
     """`propagate`'s keywords for the solves of a sensitivity: one `SolverOptions`."""
     options = solver_options(options, rtol=rtol, atol=atol, solver=solver,
                              max_steps=max_steps, dt0=dt0)
-    return dict(options=options)
+    return dict(options=options.fixed_tolerances())
 
 
 def _forward(leader0, rel0, ts, body, options):
@@ -285,7 +285,7 @@ def stm(
     `(T, N, 6, 6)` and `leader_leader` `(T, 6, 6)`.
     """
     opts = solver_options(options, rtol=rtol, atol=atol, solver=solver,
-                          max_steps=max_steps, dt0=dt0)
+                          max_steps=max_steps, dt0=dt0).fixed_tolerances()
     warn_if_low_precision(jnp.asarray(leader0), "leader0")
     warn_if_low_precision(jnp.asarray(rel0), "rel0")
     leader0, rel, ts, body, single = _prepare(leader0, rel0, ts, body)

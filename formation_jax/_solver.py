@@ -241,7 +241,7 @@ def reverse_checkpoints(ts, leader0, rtol, body: Body = EARTH) -> int:
     `leader0` counts orbits at the period of a circular orbit at the body's surface.
     """
     cap = 16 + int(np.shape(ts)[0]) // 3
-    if not _concrete(ts, body):
+    if not _concrete(ts, body, rtol):
         return cap
     ts = np.asarray(ts, dtype=float)
     if _concrete(leader0):
@@ -290,14 +290,16 @@ class SolverOptions(eqx.Module):
     **Fields** (keyword-only; every one is checked when the object is built, and a bad
     value raises `ValueError` naming the field):
 
-    - `rtol`: relative accuracy of each step, 0 < rtol < 1; default 1e-11. For the
+    - `accuracy`: a target for the worst follower's position error over the run, km
+      (> 0), from which `propagate` and `monte_carlo` choose the tolerances; default
+      `None`: 1 mm there unless `rtol` or `atol` is given (see `propagate`). Not with
+      `rtol`/`atol`.
+    - `rtol`: relative accuracy of each step, 0 < rtol < 1; default `None`: chosen from
+      `accuracy` where an entry point has accuracy targets, else 1e-11. For the
       leader relative to its orbit (r, v, h, 1 rad), for each follower relative to its
       own separation (see `propagate`).
     - `atol`: floor on each follower's per-step position error, km, >= 0 (velocities
-      use the same times the mean motion); default 1e-12 km.
-    - `accuracy`: a target for the worst follower's position error over the run, km
-      (> 0), from which the tolerances are chosen; default `None` (use `rtol`, `atol`).
-      Not implemented yet: an entry point given one raises `NotImplementedError`.
+      use the same times the mean motion); default `None`: as `rtol`, else 1e-12 km.
     - `solver`: a `diffrax.AbstractSolver`; default `None`: for formation solves the
       fused formation solver (`FormationDopri8`, the Dopri8 method written out for many
       followers), for the linear model's STM `diffrax.Dopri8()`.
@@ -330,8 +332,8 @@ class SolverOptions(eqx.Module):
     def __init__(
         self,
         *,
-        rtol: float = DEFAULT_RTOL,
-        atol: float = DEFAULT_ATOL,
+        rtol: float | None = None,
+        atol: float | None = None,
         accuracy: float | None = None,
         solver: diffrax.AbstractSolver | None = None,
         max_steps: int = DEFAULT_MAX_STEPS,
@@ -342,8 +344,8 @@ class SolverOptions(eqx.Module):
     ):
         # The order of the checks is that of propagate's before this object existed, so
         # a call with several bad options reports the same one.
-        self.rtol = check_rtol(rtol)
-        self.atol = check_atol(atol)
+        self.rtol = None if rtol is None else check_rtol(rtol)
+        self.atol = None if atol is None else check_atol(atol)
         self.max_steps = check_max_steps(max_steps)
         self.dt0 = check_dt0(dt0)
         _adjoint(adjoint)
@@ -371,6 +373,20 @@ class SolverOptions(eqx.Module):
                 f"are {', '.join(fields)}"
             )
         return SolverOptions(**{**fields, **changes})
+
+    def fixed_tolerances(self) -> "SolverOptions":
+        """These options with `rtol` and `atol` filled in with the fixed defaults (1e-11,
+        1e-12 km) where not given, for the solves that have no accuracy target (the
+        sensitivities, covariance, the linear model); a target here is an error."""
+        if self.accuracy is not None:
+            raise ValueError(
+                f"accuracy={self.accuracy!r}: accuracy targets are for propagate and "
+                "monte_carlo; give rtol and atol here"
+            )
+        return self.replace(
+            rtol=DEFAULT_RTOL if self.rtol is None else self.rtol,
+            atol=DEFAULT_ATOL if self.atol is None else self.atol,
+        )
 
     def diffrax_adjoint(self) -> diffrax.AbstractAdjoint:
         """`adjoint` as a `diffrax.AbstractAdjoint`."""
@@ -406,15 +422,6 @@ def solver_options(options: SolverOptions | None, **keywords) -> SolverOptions:
         raise ValueError(f"options must be None or a SolverOptions, got {options!r}")
     given = {k: v for k, v in keywords.items() if v is not UNSET}
     return options.replace(**given) if given else options
-
-
-def reject_accuracy(options: SolverOptions, where: str):
-    """Until accuracy targets exist, a target is an error rather than silently ignored."""
-    if options.accuracy is not None:
-        raise NotImplementedError(
-            f"{where}: SolverOptions.accuracy (a target position error, km) is not "
-            "implemented yet; give rtol and atol instead"
-        )
 
 
 # ------------------------------------------------------------- the formation solver
