@@ -7,6 +7,7 @@ one exits with status 2 and one line naming the flag, never a traceback.
 """
 
 import argparse
+import os
 import sys
 import time
 
@@ -31,8 +32,14 @@ def setup_jax(args):
 
     from ._cache import enable_compilation_cache
 
-    # The command line owns its process, so unlike the library it may set float64.
+    # The command line owns its process, so unlike the library it may set float64, and
+    # one CPU device per core (JAX gives the CPU one device unless told before it
+    # starts): propagate then splits large formations over every core.
     jax.config.update("jax_enable_x64", True)
+    try:
+        jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+    except RuntimeError:  # the backend was already started (e.g. main() called twice)
+        pass
     if args.compilation_cache:
         # A second run then loads the compiled solves instead of compiling them again.
         enable_compilation_cache()

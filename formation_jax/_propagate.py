@@ -16,6 +16,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 from . import _solver
 from ._accuracy import RTOL_MIN, choose_tolerances, resolve_tolerances
 from ._body import EARTH, Body, check_body
+from ._distributed import gather, global_mesh, shard_host_array
 from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
 from ._elements import leader_mean_motion
@@ -605,11 +606,30 @@ def propagate(
                 # Arrays, not Python floats (static in filter_jit): one compiled solve
                 # serves every tolerance.
                 rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
-                ts_out, leader, relative, num_steps, result, (t_f, t_l) = _solve_nonlinear(
-                    leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint_,
-                    throw and not host_checked, meter, dt0, bool(step_to_outputs),
-                    disturbance, host_checked, shards, _solver.CHUNK,
+                arrays = (leader0, rel, ts, body, rtol, atol, disturbance)
+                other_processes = shards is not None and any(
+                    d.process_index != jax.process_index() for d in shards
                 )
+                if other_processes:
+                    # jax.distributed: every process holds the same inputs; as arrays
+                    # replicated over all processes' devices, each device then solves
+                    # its share of the followers.
+                    mesh = global_mesh("followers", shards)
+                    arrays = jax.tree.map(
+                        lambda x: shard_host_array(np.asarray(x), mesh, None)
+                        if eqx.is_array(x) else x, arrays,
+                    )
+                leader0_, rel_, ts_, body_, rtol_, atol_, disturbance_ = arrays
+                out = _solve_nonlinear(
+                    leader0_, rel_, ts_, body_, rtol_, atol_, solver, max_steps, adjoint_,
+                    throw and not host_checked, meter, dt0, bool(step_to_outputs),
+                    disturbance_, host_checked, shards, _solver.CHUNK,
+                )
+                if other_processes:
+                    # The whole result on every process.
+                    out = jax.tree.map(lambda x: jnp.asarray(gather(x)) if eqx.is_array(x)
+                                       else x, out)
+                ts_out, leader, relative, num_steps, result, (t_f, t_l) = out
             if throw and host_checked and result != diffrax.RESULTS.successful:
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
     if single:

@@ -69,8 +69,18 @@ def _helpers():
     return {"x": x, "w": w, "scaled": gather(scaled), "total": gather(total)}
 
 
+def _propagate():
+    # Six followers split over every process's devices (explicit tolerances: no
+    # calibration); every process receives the whole trajectory.
+    rel0 = np.concatenate([REL0, REL0 * 2, REL0 * 3])
+    traj = fj.propagate(LEADER0, rel0, TS, rtol=1e-9, atol=1e-10, devices=jax.devices())
+    return {"relative": np.asarray(traj.relative), "leader": np.asarray(traj.leader),
+            "num_steps": np.asarray(traj.num_steps)}
+
+
 SCENARIOS = {
     "helpers": _helpers,
+    "propagate": _propagate,
     # Followers dispersed only: each device solves its share of a chunk as one formation.
     "monte_carlo_rel": lambda: _monte_carlo(rel_cov=REL_COV),
     # With the leader dispersed: one solve per sample.

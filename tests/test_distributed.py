@@ -20,7 +20,7 @@ import formation_jax as fj
 from formation_jax._distributed import gather, global_mesh, shard_host_array
 
 WORKER = os.path.join(os.path.dirname(__file__), "distributed_worker.py")
-SCENARIOS = ("helpers", "monte_carlo_rel", "monte_carlo_leader")
+SCENARIOS = ("helpers", "propagate", "monte_carlo_rel", "monte_carlo_leader")
 # Startup, compilation and 100 samples per Monte Carlo scenario, on 2 busy cores.
 TIMEOUT_S = 420
 
@@ -115,6 +115,17 @@ def test_monte_carlo_over_two_processes_equals_one_process(runs, scenario):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
         # ...as the single process with the same devices, to rounding.
         np.testing.assert_allclose(a[k], one[k], rtol=1e-12, atol=0, err_msg=k)
+
+
+def test_propagate_over_two_processes_equals_one_process(runs):
+    two, one = runs
+    # Each process's device solves three followers as one chunk: as the two devices of
+    # one process do.
+    for k in ("relative", "leader", "num_steps"):
+        np.testing.assert_array_equal(two[0][f"propagate/{k}"], two[1][f"propagate/{k}"])
+        np.testing.assert_allclose(two[0][f"propagate/{k}"], one[f"propagate/{k}"],
+                                   rtol=0, atol=1e-12)
+    assert two[0]["propagate/relative"].shape == (4, 6, 6)
 
 
 def test_shard_host_array_and_gather_in_one_process():
