@@ -11,10 +11,12 @@ Units: km, s, rad. Arrays of satellites are `(M, 3)`; trajectories `(T, M, 3)`.
 
 import copy
 import math
+import multiprocessing as mp
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from multiprocessing import shared_memory
 from pathlib import Path
 
 import numpy as np
@@ -241,6 +243,158 @@ class HeyokaBatch:
         r, v, steps = self.propagate(np.vstack([form.r_l, form.r_f]),
                                      np.vstack([form.v_l, form.v_f]), form.ts)
         return lvlh(r[:, 0], v[:, 0], r[:, 1:], v[:, 1:]), steps
+
+
+def _shared(name_or_size, shape, create=False):
+    """A numpy view on a shared-memory block, and the block (keep it alive)."""
+    if create:
+        shm = shared_memory.SharedMemory(create=True, size=max(1, name_or_size))
+    else:
+        shm = shared_memory.SharedMemory(name=name_or_size)
+    return np.ndarray(shape, np.float64, buffer=shm.buf), shm
+
+
+def _heyoka_worker(conn, start, done, command, cpu, rank, tol, batch_size):
+    """One worker of `HeyokaProcesses`: build (JIT-compile) an integrator, then serve
+    each formation the parent loads, until it sends None."""
+    hb = HeyokaBatch(tol, batch_size)
+    conn.send((hb.compile_s, hb.order, hb.batch_size))
+    while (msg := conn.recv()) is not None:
+        _serve_formation(hb, msg, conn, start, done, command, cpu, rank)
+
+
+def _integrate_share(hb, states, out, steps, lo, hi, ts):
+    if hi > lo:
+        r, v, s = hb.propagate(states[lo:hi, :3], states[lo:hi, 3:], ts)
+        out[:, lo:hi, :3], out[:, lo:hi, 3:], steps[lo:hi] = r, v, s
+
+
+def _serve_formation(hb, msg, conn, start, done, command, cpu, rank):
+    """Integrate satellites [lo, hi) of the loaded formation once (untimed), then again
+    each time the barrier `start` releases this worker with `command` 1, writing the
+    ECI states into shared memory and meeting the parent at `done`; return on 0."""
+    names, m, ts, lo, hi = msg
+    states, shm_in = _shared(names[0], (m, 6))
+    out, shm_out = _shared(names[1], (len(ts), m, 6))
+    steps, shm_steps = _shared(names[2], (m,))
+
+    share = (hb, states, out, steps, lo, hi, ts)
+    _integrate_share(*share)  # untimed: first use of this shape
+    conn.send("loaded")
+    while True:
+        start.wait()
+        if command.value == 0:
+            break
+        c0 = time.process_time()
+        _integrate_share(*share)
+        cpu[rank] = time.process_time() - c0
+        done.wait()
+    del share, states, out, steps  # views on the blocks: drop them before close
+    for shm in (shm_in, shm_out, shm_steps):
+        shm.close()
+    conn.send("unloaded")
+
+
+class HeyokaProcesses:
+    """heyoka's batch integrator in `procs` worker processes (spawned), each owning one
+    integrator and a contiguous share of the satellites (whole SIMD batches).
+
+    The constructor starts the workers and waits until each has JIT-compiled its
+    integrator; `load(form)` puts the formation's ECI states in shared memory and has
+    each worker integrate its share once, untimed. `formation()` is the part to time:
+    it releases the waiting workers on a barrier, waits for all of them on a second
+    one and differences the states (written by the workers into shared memory) into
+    LVLH. Process start-up and compilation are thus outside it; handing the work out
+    and collecting it are inside. Use as a context manager (or call `close`).
+    """
+
+    def __init__(self, tol: float, batch_size: int | None = None, procs: int = 2,
+                 timeout: float = 3600.0):
+        ctx = mp.get_context("spawn")
+        self.procs = procs
+        self._start = ctx.Barrier(procs + 1, timeout=timeout)
+        self._done = ctx.Barrier(procs + 1, timeout=timeout)
+        self._command = ctx.Value("i", 1, lock=False)
+        self._cpu = ctx.Array("d", procs, lock=False)
+        self._conns, self._workers = [], []
+        start = time.perf_counter()
+        for rank in range(procs):
+            parent, child = ctx.Pipe()
+            w = ctx.Process(target=_heyoka_worker, daemon=True,
+                            args=(child, self._start, self._done, self._command, self._cpu,
+                                  rank, tol, batch_size))
+            w.start()
+            self._conns.append(parent)
+            self._workers.append(w)
+        info = [c.recv() for c in self._conns]
+        # Start-up (spawn, imports) and compile together; the compile alone is in info.
+        self.startup_s = time.perf_counter() - start
+        self.compile_s = max(i[0] for i in info)
+        self.order, self.batch_size = info[0][1], info[0][2]
+        self.tol = tol
+        self._form = None
+        self._shm = []
+
+    def load(self, form: Formation):
+        """Hand `form` to the workers and run it once on each (untimed)."""
+        self._unload()
+        m, t, b = form.n + 1, len(form.ts), self.batch_size
+        states, shm_in = _shared(m * 6 * 8, (m, 6), create=True)
+        out, shm_out = _shared(t * m * 6 * 8, (t, m, 6), create=True)
+        steps, shm_steps = _shared(m * 8, (m,), create=True)
+        states[:, :3] = np.vstack([form.r_l, form.r_f])
+        states[:, 3:] = np.vstack([form.v_l, form.v_f])
+        self._shm = [shm_in, shm_out, shm_steps]
+        self._out, self._steps = out, steps
+        # Whole batches per worker, as even as that allows.
+        nb = -(-m // b)
+        edges = [min(m, b * (nb * k // self.procs)) for k in range(self.procs + 1)]
+        names = tuple(s.name for s in self._shm)
+        for k, c in enumerate(self._conns):
+            c.send((names, m, np.asarray(form.ts, np.float64), edges[k], edges[k + 1]))
+        for c in self._conns:
+            if c.recv() != "loaded":
+                raise RuntimeError("a heyoka worker failed to load the formation")
+        self._form = form
+        self._command.value = 1
+
+    def formation(self):
+        """The task on the loaded formation: relative states `(T, n, 6)` and steps
+        `(n + 1,)`, as `HeyokaBatch.formation`."""
+        self._start.wait()
+        self._done.wait()
+        y = self._out
+        return lvlh(y[:, 0, :3], y[:, 0, 3:], y[:, 1:, :3], y[:, 1:, 3:]), self._steps.copy()
+
+    def worker_cpu_s(self) -> float:
+        """CPU time of the workers in the last `formation()` call, summed."""
+        return float(sum(self._cpu))
+
+    def _unload(self):
+        if self._form is None:
+            return
+        self._command.value = 0
+        self._start.wait()
+        for c in self._conns:
+            c.recv()
+        del self._out, self._steps
+        for shm in self._shm:
+            shm.close()
+            shm.unlink()
+        self._shm, self._form = [], None
+
+    def close(self):
+        self._unload()
+        for c in self._conns:
+            c.send(None)
+        for w in self._workers:
+            w.join(timeout=10)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 # --- tolerance calibration --------------------------------------------------------------
