@@ -309,7 +309,7 @@ class HeyokaProcesses:
     """
 
     def __init__(self, tol: float, batch_size: int | None = None, procs: int = 2,
-                 timeout: float = 3600.0):
+                 timeout: float = 600.0):
         ctx = mp.get_context("spawn")
         self.procs = procs
         self._start = ctx.Barrier(procs + 1, timeout=timeout)

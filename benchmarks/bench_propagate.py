@@ -231,14 +231,15 @@ def main():
     if "accuracy" in sig:
         default_kw = {} if args.accuracy is None else {"accuracy": args.accuracy}
         acc = args.accuracy if args.accuracy is not None else sig["accuracy"].default
-        default_label = f"default, accuracy {acc:g} km"
+        default_label = f"default, accuracy {acc} km" if args.accuracy is None else (
+            f"accuracy {acc} km")
     else:
         if args.accuracy is not None:
             print("note: propagate takes no `accuracy` argument in this version; "
                   "--accuracy is ignored")
         default_kw = {}
-        default_label = (f"default, rtol {sig['rtol'].default:g}, "
-                         f"atol {sig['atol'].default:g}")
+        default_label = (f"default, rtol {sig['rtol'].default}, "
+                         f"atol {sig['atol'].default}")
 
     info = dict(
         machine=platform.processor() or platform.machine(), cores=os.cpu_count(),
@@ -358,7 +359,10 @@ def main():
                              cpu_s=cpu * scale, steps=float(np.mean(steps)),
                              error_mm=error_mm(rel[:, [sub.index(k) for k in ev]], ev),
                              tol=f"rtol {s_tol:g}, atol {1e-3 * s_tol:g}", note=note))
-            print(f"N = {n} done, load average {os.getloadavg()[0]:.2f}", flush=True)
+            load = os.getloadavg()[0]
+            for r in rows:
+                r.setdefault("load_after", load)
+            print(f"N = {n} done, load average {load:.2f}", flush=True)
     finally:
         for pool in pools.values():
             pool.close()
@@ -411,8 +415,8 @@ def print_table(rows, info, peak, peak_gflops, ratios, procs):
           "and scipy's are the mean per satellite (scipy: evaluations / 12).")
     print("error: max relative-position error vs the truth over the output times, on the "
           "evaluated followers < N.")
-    print("cpu s: this process's CPU time; heyoka P processes: the parent's plus the "
-          "workers' during the run.")
+    print("cpu s: this process's CPU time (median); heyoka P processes: the parent's "
+          "plus the workers' in the last run.")
     used = sorted({r["devices_used"] for r in rows if "devices_used" in r})
     print(f"formation_jax: {info['devices']} JAX CPU devices available; its output was "
           f"on {', '.join(map(str, used))} device(s).")
