@@ -347,9 +347,8 @@ def main():
             if n <= args.scipy_max:
                 sub, note = list(range(n)), ""
             else:  # a subset that contains the evaluated followers, spread over all n
-                k = args.scipy_subset
-                rest = [int(i) for i in np.linspace(0, n - 1, k) if i not in ev]
-                sub = sorted(set(ev) | set(rest[: max(0, k - len(ev))]))
+                spread = np.linspace(0, n - 1, max(1, args.scipy_subset - len(ev)))
+                sub = sorted(set(ev) | {int(round(i)) for i in spread})
                 note = f"extrapolated from {len(sub)} followers"
             wall, cpu, (rel, steps) = timed(
                 functools.partial(bl.scipy_formation, full.take(sub), s_tol),
