@@ -230,7 +230,9 @@ def main():
     sig = inspect.signature(fj.propagate).parameters
     if "accuracy" in sig:
         default_kw = {} if args.accuracy is None else {"accuracy": args.accuracy}
-        acc = args.accuracy if args.accuracy is not None else sig["accuracy"].default
+        from formation_jax._accuracy import DEFAULT_ACCURACY
+
+        acc = args.accuracy if args.accuracy is not None else DEFAULT_ACCURACY
         default_label = f"default, accuracy {acc} km" if args.accuracy is None else (
             f"accuracy {acc} km")
     else:
