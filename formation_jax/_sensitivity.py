@@ -36,6 +36,7 @@ from ._propagate import (
 )
 from ._solver import (
     UNSET,
+    FormationDopri8,
     SolverOptions,
     _FormationNorm,
     _position_scale,
@@ -198,7 +199,9 @@ def _stm_solve(leader0, rel0, ts, body, options, wrt_leader):
     """The formation and its state-transition columns in one solve. Followers (6, N)
     inside, as in `propagate`."""
     rtol, atol, disturbance = options["rtol"], options["atol"], options.get("disturbance")
-    solver = options["solver"] or diffrax.Dopri8()
+    # The formation solver, as propagate: the matrices are then the derivatives of
+    # propagate's own solution.
+    solver = options["solver"] or FormationDopri8()
     sep0 = jnp.linalg.norm(rel0[:, :3], axis=-1)
     # The same error control as propagate's, on the formation alone (the norm takes the
     # first entry of a tuple state): the same steps as the forward solve.

@@ -266,7 +266,7 @@ def _check_accuracy(accuracy, name: str = "accuracy"):
         return None
     v = _number(accuracy, name)
     if not (np.isfinite(v) and v > 0.0):
-        raise ValueError(f"{name} must be None or a finite number > 0 km, got {v:.10g}")
+        raise ValueError(f"{name} must be a finite number > 0 km, got {v:.10g}")
     return v
 
 

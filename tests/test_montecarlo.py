@@ -165,7 +165,8 @@ def test_failed_samples_are_reported_and_excluded():
     # 512 samples: one chunk of the shape the other tests compiled.
     n = 512
     broken = {3: FAIL_INPUT, 10: FAIL_INPUT, 200: FAIL_SURFACE}
-    kw = dict(chunk_size=512, progress=False)
+    # At fixed tolerances: the agreement bounds below were set at rtol 1e-11.
+    kw = dict(chunk_size=512, progress=False, rtol=1e-11, atol=1e-12)
     a = monte_carlo(LEADER0, REL0, TS, jax.random.key(0), n, **kw,
                     sampler=_designed(TINY_COV, np.arange(n), broken=(3, 10, 200)))
     np.testing.assert_array_equal(a.failed_indices, sorted(broken))
@@ -202,7 +203,8 @@ def test_failed_shared_solve_is_redone_per_sample_and_both_agree(monkeypatch):
     # The leader is shared, so a chunk is one formation solve. Sample 5 falls almost
     # through the centre: that solve hits max_steps, and the chunk is solved again
     # sample by sample, where only sample 5 fails.
-    kw = dict(chunk_size=8, progress=False, max_steps=4000)
+    # At fixed tolerances (rtol 1e-11), at which sample 5 exhausts max_steps.
+    kw = dict(chunk_size=8, progress=False, max_steps=4000, rtol=1e-11, atol=1e-12)
     key = jax.random.key(0)
     a = monte_carlo(LEADER0, REL0, TS, key, 8, **kw,
                     sampler=_designed(TINY_COV, np.arange(8), broken=(-1, -1, -1, 5)))

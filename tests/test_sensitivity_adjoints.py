@@ -34,7 +34,8 @@ def _body(j2=None):
 
 def _cost(leader0, rel0, body, adjoint="reverse"):
     """Smooth cost of every output: squared separations plus a leader term."""
-    tr = fj.propagate(leader0, rel0, TS, body=body, adjoint=adjoint)
+    # At stm's fixed default tolerances (the bounds below were set there).
+    tr = fj.propagate(leader0, rel0, TS, body=body, adjoint=adjoint, rtol=1e-11, atol=1e-12)
     return jnp.sum(tr.relative[..., :3] ** 2) + 1e-3 * jnp.sum(tr.leader[:, 0])
 
 
@@ -96,7 +97,8 @@ def test_stm_equals_forward_mode_through_the_solver():
     wrt_leader = True
     def f(z):
         d_leader = z[:6] if wrt_leader else 0.0
-        tr = fj.propagate(LEADER0 + d_leader, REL0 + z[-6:], TS, body=_body(), adjoint="forward")
+        tr = fj.propagate(LEADER0 + d_leader, REL0 + z[-6:], TS, body=_body(), adjoint="forward",
+                          rtol=1e-11, atol=1e-12)
         return tr.leader, tr.relative
 
     m = 12 if wrt_leader else 6
@@ -130,5 +132,5 @@ def test_stm_in_chunks_of_followers(monkeypatch, wrt_leader):
         assert a.shape == b.shape, name
         scale = np.max(np.abs(b), axis=tuple(range(b.ndim - 1)), keepdims=True)
         assert np.max(np.abs(a - b) / np.maximum(scale, 1e-300)) < 1e-8, name
-    nominal = fj.propagate(LEADER0, REL0, TS, body=_body()).relative
+    nominal = fj.propagate(LEADER0, REL0, TS, body=_body(), rtol=1e-11, atol=1e-12).relative
     np.testing.assert_allclose(chunked.relative, nominal, rtol=0, atol=1e-9)

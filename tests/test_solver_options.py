@@ -34,7 +34,11 @@ def _same_trajectory(a, b):
 
 def test_defaults_are_propagates_defaults():
     o = fj.SolverOptions()
-    assert (o.rtol, o.atol, o.max_steps) == (1e-11, 1e-12, 1_000_000)
+    # rtol and atol not given: propagate then targets its default accuracy (1 mm); the
+    # solves without targets use the fixed defaults.
+    assert (o.rtol, o.atol, o.max_steps) == (None, None, 1_000_000)
+    o = o.fixed_tolerances()
+    assert (o.rtol, o.atol) == (1e-11, 1e-12)
     assert (o.accuracy, o.solver, o.dt0, o.progress_meter) == (None, None, None, None)
     assert o.adjoint == "reverse" and o.step_to_outputs is True
     fj.propagate  # noqa: B018  (imports the module, as the benchmarks do)
@@ -49,7 +53,7 @@ def test_replace_and_equality():
     o = fj.SolverOptions(rtol=1e-9, max_steps=5000)
     p = o.replace(atol=1e-10)
     assert (p.rtol, p.atol, p.max_steps) == (1e-9, 1e-10, 5000)
-    assert o.atol == 1e-12  # frozen: replace returns a copy
+    assert o.atol is None  # frozen: replace returns a copy
     assert p == fj.SolverOptions(rtol=1e-9, atol=1e-10, max_steps=5000)
     assert hash(p) == hash(fj.SolverOptions(rtol=1e-9, atol=1e-10, max_steps=5000))
     with pytest.raises(AttributeError):
@@ -95,12 +99,6 @@ def test_bad_keyword_beside_good_options_names_the_keyword():
         fj.propagate(LEADER0, REL0, TS, options=fj.SolverOptions(rtol=1e-9), dt0=0.0)
 
 
-def test_accuracy_target_is_not_silently_ignored():
-    # Carried by SolverOptions; until propagate implements it, asking for it is an error.
-    with pytest.raises(NotImplementedError, match=r"accuracy"):
-        fj.propagate(LEADER0, REL0, TS, options=fj.SolverOptions(accuracy=1e-3))
-
-
 # --------------------------------------------------------------------------- results
 
 
@@ -128,6 +126,10 @@ def test_given_keyword_replaces_the_field():
 
 class _Stop(Exception):
     pass
+
+
+def _sensitivity_module():
+    return importlib.import_module("formation_jax._sensitivity")
 
 
 def _recorder(seen):
@@ -173,8 +175,16 @@ def _entry_points():
 def test_entry_point_passes_options_and_keyword_overrides(name, monkeypatch):
     module, call = _entry_points()[name]
     seen = []
-    monkeypatch.setattr(importlib.import_module(f"formation_jax.{module}"), "propagate",
-                        _recorder(seen))
+    if name in ("stm", "predict_covariance"):
+        # stm integrates its variational equations itself: its solve is the stand-in.
+        def fake(leader0, rel, ts, body, kwargs, wrt_leader):
+            seen.append(_solver.SolverOptions(**kwargs))
+            raise _Stop
+
+        monkeypatch.setattr(_sensitivity_module(), "_stm", fake)
+    else:
+        monkeypatch.setattr(importlib.import_module(f"formation_jax.{module}"), "propagate",
+                            _recorder(seen))
     options = fj.SolverOptions(rtol=3.1e-7, atol=2.7e-9, max_steps=12_345, dt0=17.0)
     with pytest.raises(_Stop):
         call(options=options, rtol=4.3e-8)

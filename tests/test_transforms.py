@@ -149,26 +149,33 @@ class _CompileCounter:
         return sum(e.endswith("backend_compile_duration") for e in self.events)
 
 
+FIXED = dict(rtol=1e-10, atol=1e-11)
+
+
 def test_repeated_calls_do_not_recompile():
     counter = _CompileCounter()
     jax.monitoring.register_event_duration_secs_listener(counter)
     try:
+        # Fixed tolerances: the default accuracy target also compiles its calibration
+        # solve, once per process, which another test may already have done
+        # (tests/test_accuracy_target.py checks that path).
         # Shapes used nowhere else, so the first call must compile once and only once
         # (which also shows that the counter sees the library's compilations).
         ts = jnp.linspace(0.0, 0.5 * PERIOD, 7)
         rel0 = REL0[:2] * 0.5
         body = fj.Body(mu=jnp.asarray(ref.MU), radius=jnp.asarray(ref.RE), j2=jnp.asarray(ref.J2))
-        fj.propagate(_leader(), rel0, ts, body=body)
+        fj.propagate(_leader(), rel0, ts, body=body, **FIXED)
         assert (counter.traces(), counter.compiles()) == (1, 1)
         # New values of every array input, including the body's constants: no recompile.
-        fj.propagate(_leader(e=0.02, inc=2.0), rel0 * 3, ts * 2, body=body)
+        fj.propagate(_leader(e=0.02, inc=2.0), rel0 * 3, ts * 2, body=body, **FIXED)
         fj.propagate(
             _leader(),
             -rel0,
             ts + 100.0,
             body=fj.Body(mu=body.mu * 1.001, radius=body.radius, j2=body.j2 * 2),
+            **FIXED,
         )
-        fj.propagate(np.asarray(_leader()), np.asarray(rel0), np.asarray(ts), body=body)
+        fj.propagate(np.asarray(_leader()), np.asarray(rel0), np.asarray(ts), body=body, **FIXED)
         assert (counter.traces(), counter.compiles()) == (1, 1)
     finally:
         jax.monitoring.unregister_event_duration_listener(counter)
