@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._accuracy import check_accuracy
 from ._body import EARTH, Body
 from ._dynamics import (
     FormationState,
@@ -47,7 +48,7 @@ from ._dynamics import (
     leader_terms,
 )
 from ._elements import leader_mean_motion
-from ._validate import _number, check_atol, check_dt0, check_max_steps, check_rtol
+from ._validate import check_atol, check_dt0, check_max_steps, check_rtol
 
 # Defaults chosen by tests/test_accuracy.py and docs in README ("Accuracy and cost"):
 # relative positions within 1 mm of an ECI truth over 20 orbits, separations to 50 km,
@@ -261,13 +262,8 @@ def _concrete(*trees) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(trees))
 
 
-def _check_accuracy(accuracy, name: str = "accuracy"):
-    if accuracy is None:
-        return None
-    v = _number(accuracy, name)
-    if not (np.isfinite(v) and v > 0.0):
-        raise ValueError(f"{name} must be a finite number > 0 km, got {v:.10g}")
-    return v
+def _check_accuracy(accuracy):
+    return None if accuracy is None else check_accuracy(accuracy)
 
 
 def _check_instance(x, cls, name: str, what: str):
