@@ -641,8 +641,10 @@ def propagate(
     return traj
 
 
-# Below this many followers per device, splitting costs more than it saves.
-MIN_FOLLOWERS_PER_DEVICE = 512
+# Below this many followers per device, splitting costs more than it saves. Measured
+# (LEO, 10 orbits, rtol 1e-8, 2 CPU devices on 2 idle cores; 1 device / 2 devices):
+# 32 followers 0.53x, 64 1.1x, 128 2.1x, 256 and 512 1.9x, 2048 1.9x.
+MIN_FOLLOWERS_PER_DEVICE = 64
 
 
 def _shard_devices(devices, n, host_checked):
