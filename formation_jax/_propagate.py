@@ -208,7 +208,7 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
 
     if solver is not None:
         return solve(solver, devices, inputs)
-    fused = FormationDopri8(dense=not step_to_outputs)
+    fused = FormationDopri8(dense=not step_to_outputs, second_order=True)
     generic = diffrax.Dopri8()
     if isinstance(adjoint, diffrax.BacksolveAdjoint):
         return solve(generic, None, inputs)

@@ -493,6 +493,11 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     """
 
     dense: bool = eqx.field(static=True, default=False)
+    # The state is a FormationState with the followers as six arrays (x, y, z, x', y',
+    # z'): the first three derivatives are then the stage's own velocities, taken from
+    # it rather than from the field, whose copies of them are otherwise kernels of
+    # their own (six per stage, ~10 % of a step at 1,000 followers).
+    second_order: bool = eqx.field(static=True, default=False)
     term_structure: ClassVar = diffrax.AbstractTerm
 
     @property
@@ -519,14 +524,23 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
         )
         dt = t1 - t0
 
+        def evaluated(t, y):
+            f = terms.vf(t, y, args)
+            return (f.leader, f.relative[3:]) if self.second_order else f
+
         def field(t, y):
             # The predicate is always true for a finite step; XLA cannot prove it, so
             # the field stays a computation of its own (see the module docstring).
-            return jax.lax.cond(
+            f = jax.lax.cond(
                 jnp.isfinite(t),
-                lambda: terms.vf(t, y, args),
-                lambda: jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), y),
+                lambda: evaluated(t, y),
+                lambda: jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype),
+                                     jax.eval_shape(evaluated, t, y)),
             )
+            if self.second_order:
+                leader, accelerations = f
+                return FormationState(leader, (*y.relative[3:], *accelerations))
+            return f
 
         ks = [f0]
         for a, c in zip(tableau.a_lower, tableau.c, strict=True):
