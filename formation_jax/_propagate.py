@@ -206,44 +206,15 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
                                 adjoint, throw, progress_meter, dt0, step_to_outputs,
                                 disturbance, devices, chunk_size)
 
+    checkpointed = isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint)
     if solver is not None:
+        if isinstance(solver, FormationDopri8) and checkpointed:
+            solver = eqx.tree_at(lambda s: s.checkpointed, solver, True)
         return solve(solver, devices, inputs)
-    fused = FormationDopri8(dense=not step_to_outputs)
-    generic = diffrax.Dopri8()
     if isinstance(adjoint, diffrax.BacksolveAdjoint):
-        return solve(generic, None, inputs)
-    if isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint):
-        # Reverse mode through the fused solver's checkpointed loop is wrong once it
-        # recomputes steps from checkpoints (fewer stored states than steps): measured,
-        # 24.8 instead of 41.1 (central differences, forward mode and diffrax's Dopri8
-        # all give 41.1) with 10 of 27 steps stored. Until that is understood the
-        # value comes from the fused solver and the derivative from diffrax's Dopri8,
-        # whose checkpointed reverse mode is exact for its own (equally accurate)
-        # solution.
-        return _value_and_other_gradient(
-            functools.partial(solve, fused, devices), functools.partial(solve, generic, None),
-            inputs,
-        )
+        return solve(diffrax.Dopri8(), None, inputs)
+    fused = FormationDopri8(dense=not step_to_outputs, checkpointed=checkpointed)
     return solve(fused, devices, inputs)
-
-
-def _value_and_other_gradient(value_fn, gradient_fn, inputs):
-    """`value_fn(inputs)`, differentiated in reverse mode as `gradient_fn` is."""
-    dynamic, static = eqx.partition(inputs, eqx.is_array)
-
-    @jax.custom_vjp
-    def f(dynamic):
-        return value_fn(eqx.combine(dynamic, static))
-
-    def f_fwd(dynamic):
-        return value_fn(eqx.combine(dynamic, static)), dynamic
-
-    def f_bwd(dynamic, cotangent):
-        _, vjp = jax.vjp(lambda d: gradient_fn(eqx.combine(d, static)), dynamic)
-        return vjp(cotangent)
-
-    f.defvjp(f_fwd, f_bwd)
-    return f(dynamic)
 
 
 def _solve_formation(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,

@@ -490,9 +490,16 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     `dense=True` keeps all stages for Dopri8's 7th-order dense output (outputs between
     step ends); otherwise outputs are taken at step ends (`step_to_outputs`), and the
     interpolant is linear.
+
+    `checkpointed=True` is for reverse mode through
+    `diffrax.RecursiveCheckpointAdjoint` (`propagate` sets it there): the step's
+    backward pass then re-runs the step itself, so every step the checkpointed loop
+    recomputes has the forward's step sizes. It makes the step reverse-mode only (no
+    `jax.jvp`), so it is off by default.
     """
 
     dense: bool = eqx.field(static=True, default=False)
+    checkpointed: bool = eqx.field(static=True, default=False)
     term_structure: ClassVar = diffrax.AbstractTerm
 
     @property
@@ -513,39 +520,85 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        tableau = diffrax.Dopri8.tableau
-        f0 = jax.lax.cond(
-            made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state
-        )
-        dt = t1 - t0
-
-        def field(t, y):
-            # The predicate is always true for a finite step; XLA cannot prove it, so
-            # the field stays a computation of its own (see the module docstring).
-            return jax.lax.cond(
-                jnp.isfinite(t),
-                lambda: terms.vf(t, y, args),
-                lambda: jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), y),
-            )
-
-        ks = [f0]
-        for a, c in zip(tableau.a_lower, tableau.c, strict=True):
-            y_stage = _combine(y0, dt, a, ks)
-            ks.append(field(t0 + float(c) * dt, y_stage))
-        # First same as last: the last stage is taken at t1 on the solution itself.
-        y1 = y_stage
-        y_error = jax.tree.map(
-            lambda *k: dt * sum(
-                float(b) * kj for b, kj in zip(tableau.b_error, k, strict=True) if b != 0
-            ),
-            *ks,
-        )
+        inputs = (terms, t0, t1, y0, args, solver_state)
+        if self.checkpointed:
+            y1, y_error, ks = _replayed_stages(inputs, made_jump)
+        else:
+            y1, y_error, ks = _stages(inputs, made_jump)
         if self.dense:
             # Dopri8's interpolant takes the stage increments dt * f_i.
+            dt = t1 - t0
             dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda *k: dt * jnp.stack(k), *ks))
         else:
             dense_info = dict(y0=y0, y1=y1)
         return y1, y_error, dense_info, ks[-1], diffrax.RESULTS.successful
+
+
+def _stages(inputs, made_jump):
+    """(y1, error estimate, the stage derivatives) of one Dopri8 step."""
+    terms, t0, t1, y0, args, solver_state = inputs
+    tableau = diffrax.Dopri8.tableau
+    f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state)
+    dt = t1 - t0
+
+    def field(t, y):
+        # The predicate is always true for a finite step; XLA cannot prove it, so
+        # the field stays a computation of its own (see the module docstring).
+        return jax.lax.cond(
+            jnp.isfinite(t),
+            lambda: terms.vf(t, y, args),
+            lambda: jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), y),
+        )
+
+    ks = [f0]
+    for a, c in zip(tableau.a_lower, tableau.c, strict=True):
+        y_stage = _combine(y0, dt, a, ks)
+        ks.append(field(t0 + float(c) * dt, y_stage))
+    # First same as last: the last stage is taken at t1 on the solution itself.
+    y1 = y_stage
+    y_error = jax.tree.map(
+        lambda *k: dt * sum(
+            float(b) * kj for b, kj in zip(tableau.b_error, k, strict=True) if b != 0
+        ),
+        *ks,
+    )
+    return y1, y_error, tuple(ks)
+
+
+# Why the checkpointed step has a backward pass of its own: RecursiveCheckpointAdjoint
+# recomputes steps from its checkpoints inside `jax.vjp` of the loop body, i.e. it runs
+# the linearized step, which XLA compiles, and rounds, differently from the forward's.
+# The step-size control amplifies that rounding (at the first, tiny steps the error
+# estimate is near rounding): measured, a recomputed step ended at 95.24 s instead of
+# 95.65 s, the backward sweeps restarted from different checkpoints disagreed, so the
+# steps whose transposes were taken overlapped (one ended at 9657.1 s, the next began
+# at 9651.3 s), and gradients were off by percents (20x at other tolerances).
+# diffrax.Dopri8's recomputed steps also differ from its forward's, but agree between
+# sweeps (seen, not explained). Here the recomputation runs the plain step, the
+# forward's own computation, and the step is linearized only in its own backward pass.
+@eqx.filter_custom_vjp
+def _replayed_stages(inputs, made_jump):
+    return _stages(inputs, made_jump)
+
+
+@_replayed_stages.def_fwd
+def _replayed_stages_fwd(perturbed, inputs, made_jump):
+    del perturbed
+    # The residuals are the inputs, which the backward pass has anyway.
+    return _stages(inputs, made_jump), None
+
+
+@_replayed_stages.def_bwd
+def _replayed_stages_bwd(residuals, grad_out, perturbed, inputs, made_jump):
+    del residuals, perturbed
+    out, vjp = eqx.filter_vjp(lambda x: _stages(x, made_jump), inputs)
+    # Outputs that were not differentiated come as None.
+    grad_out = jax.tree.map(
+        lambda g, o: jnp.zeros_like(o) if g is None else g, grad_out, out,
+        is_leaf=lambda x: x is None,
+    )
+    (grad_inputs,) = vjp(grad_out)
+    return grad_inputs
 
 
 def chunk_layout(n: int, chunk: int = CHUNK, parts: int = 1) -> tuple[int, int]:

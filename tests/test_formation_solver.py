@@ -135,6 +135,34 @@ def test_gradient_through_chunks_matches_finite_differences(monkeypatch):
         assert abs(grad[j, k] - fd) < 1e-3 * abs(fd)
 
 
+def test_reverse_mode_with_few_checkpoints_matches_central_differences():
+    # 3 checkpoints for ~37 steps: the backward pass recomputes most steps from
+    # checkpoints. It gave gradients off by percents (one component 24.8 instead of
+    # 41.1) while the same solve with a checkpoint per step was right.
+    leader0, rel0 = _inputs(3)
+    ts = jnp.linspace(0.0, 2 * PERIOD, 3)
+    weights = jnp.array([[1.0, 2.0, 3.0], [-2.0, 1.0, 0.5], [0.3, -1.0, 2.0]])
+
+    def cost(rel, checkpoints):
+        traj = fj.propagate(leader0, rel, ts, rtol=1e-9, atol=1e-10,
+                            adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints))
+        return jnp.sum(weights * traj.relative[-1, :, :3])
+
+    steps = int(fj.propagate(leader0, rel0, ts, rtol=1e-9, atol=1e-10).num_steps)
+    assert steps > 10 * 3
+    few = np.asarray(jax.grad(cost)(rel0, 3))
+    every = np.asarray(jax.grad(cost)(rel0, steps + 10))
+    np.testing.assert_allclose(few, every, rtol=1e-6, atol=1e-9)
+    # Central differences of the adaptive solve are noisy at ~1e-4 (a changed input
+    # moves the steps); the defect was 1e-2 and more.
+    for j in range(3):
+        for k in range(6):
+            h = 1e-5 if k < 3 else 1e-8
+            e = jnp.zeros_like(rel0).at[j, k].set(h)
+            fd = float((cost(rel0 + e, 3) - cost(rel0 - e, 3)) / (2 * h))
+            assert abs(few[j, k] - fd) < 1e-3 * np.max(np.abs(few[:, k])), (j, k, few[j, k], fd)
+
+
 def test_per_follower_disturbance_over_chunks(small_chunks):
     leader0, rel0 = _inputs(5)
     ts = jnp.linspace(0.0, PERIOD, 3)
