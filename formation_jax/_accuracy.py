@@ -211,6 +211,13 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
                              if eqx.is_array(x) else x)
     leader0, rel, ts, body = stop((leader0, rel, ts, body))
     idx = _select(leader0, rel, ts[0], ts[-1], body)
+    if solver is None:
+        # The formation solver's default is the fused Dopri8; its kernel boundaries pay
+        # off from hundreds of followers, while on the calibration's four diffrax's own
+        # Dopri8 (same tableau and controller, so the same steps and errors) runs
+        # faster and compiles in about half the time (measured, LEO, N = 2,000: 11.8 ms
+        # against 14.1 ms a call, 3.2 s against 5.8 s to compile).
+        solver = diffrax.Dopri8()
     disturbance = stop(_subset_disturbance(disturbance, idx))
     return _calibrate(solve, leader0, rel[idx], calibration_times(ts), body, solver, max_steps,
                       dt0, disturbance, jnp.asarray(accuracy, rel.dtype), host_checked)
