@@ -448,10 +448,11 @@ def propagate(
     - `max_steps`: a positive integer (default 1,000,000); the solve fails (see
       `throw`) if it needs more steps.
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`; checkpointed, storing
-      `16 + T // 3` solver states, fewer for short solves: memory within ~3x the
-      forward's; `diffrax.RecursiveCheckpointAdjoint(checkpoints=...)` chooses),
+      `16 + T // 3` solver states, fewer for short solves: measured at 2,000
+      followers, ~12x the forward's time and ~6x its memory, benchmarks/README.md;
+      `diffrax.RecursiveCheckpointAdjoint(checkpoints=...)` chooses),
       `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`, e.g.
-      `diffrax.BacksolveAdjoint()` (nonlinear model: the least memory, ~1.5x the
+      `diffrax.BacksolveAdjoint()` (nonlinear model: the least memory, ~2x the
       forward's; the continuous adjoint, equal to the default's gradient to about the
       tolerance).
       `jax.jacfwd` at the default raises a `TypeError` saying to pass

@@ -445,10 +445,10 @@ def trajectory_value_and_grad(
 
     Memory is bounded by checkpointing (`diffrax.RecursiveCheckpointAdjoint`): the
     backward pass stores `checkpoints` solver states and recomputes the steps between
-    them, so memory does not grow with the horizon. `checkpoints=None` lets diffrax
-    size the store from `max_steps` (about sqrt(2 max_steps), 1414 for the default):
-    least recomputation, a few MiB. A small number, e.g. 16, keeps memory within ~1.5x
-    the forward solve's at about twice the forward's time (benchmarks/bench_sensitivity).
+    them, so memory does not grow with the horizon. `checkpoints=None` stores
+    `16 + T // 3` states, fewer for short solves (as `propagate`'s default reverse
+    mode; at 2,000 followers ~6x the forward's memory, benchmarks/README.md); more
+    states recompute less and cost more memory.
 
     **Returns:** `(value, (d_leader0 (6,), d_rel0 (N, 6) or (6,), d_body))`, where
     `d_body` is a `Body` of derivatives with respect to mu, radius and J2.
