@@ -169,14 +169,20 @@ def test_under_jit_vmap_and_grad():
     jitted = jax.jit(lambda lead, r: fj.propagate(lead, r, ts))(leader0, rel0)
     assert float(jitted.rtol) == float(eager.rtol)
     np.testing.assert_allclose(jitted.relative, eager.relative, rtol=0, atol=1e-12)
-    batched = jax.vmap(lambda s: fj.propagate(leader0, rel0 * s, ts))(jnp.array([1.0, 3.0]))
+    # A second, three times wider formation, batched with the first: each calibrates on
+    # its own followers and meets the target against its own truth.
+    r_l, v_l, r_f, v_f = _initial(*ORBITS["leo"], (3.0, 60.0), seed=1)
+    wide = fj.relative_from_eci(r_l, v_l, r_f, v_f)
+    batched = jax.vmap(lambda r: fj.propagate(leader0, r, ts))(jnp.stack([rel0, wide]))
     assert batched.rtol.shape == (2,)
     # Batched, the calibration's solves agree with the eager ones to their integration
     # error, not to round-off (as any vmapped solve at loose tolerances), which can move
     # the choice by one step of the rounding grid (10^(1/8)).
     ratio = float(batched.rtol[0]) / float(eager.rtol)
     assert 10 ** (-1 / 8) * (1 - 1e-9) <= ratio <= 10 ** (1 / 8) * (1 + 1e-9)
-    assert float(batched.rtol[1]) < float(batched.rtol[0])  # wider formation, tighter rtol
+    truth = ref.relative_truth(r_l, v_l, r_f, v_f, ts)
+    err = np.linalg.norm(np.asarray(batched.relative[1])[..., :3] - truth[..., :3], axis=-1).max()
+    assert err <= _accuracy.DEFAULT_ACCURACY, err
     rtol, atol = float(eager.rtol), float(eager.atol)
 
     def cost(r, **kw):
