@@ -502,7 +502,8 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     # The state is a FormationState with the followers as six arrays (x, y, z, x', y',
     # z'): the first three derivatives are then the stage's own velocities, taken from
     # it rather than from the field, whose copies of them are otherwise kernels of
-    # their own (six per stage, ~10 % of a step at 1,000 followers).
+    # their own (six per stage: 136 copies per solve program at 1,000 followers, 58
+    # without them).
     second_order: bool = eqx.field(static=True, default=False)
     checkpointed: bool = eqx.field(static=True, default=False)
     term_structure: ClassVar = diffrax.AbstractTerm
