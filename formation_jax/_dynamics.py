@@ -44,22 +44,42 @@ class FormationState(NamedTuple):
     relative: Array
 
 
+def _sin_cos(inc, theta):
+    """sin and cos of the inclination and the argument of latitude."""
+    # One kernel each for the pair: in the formation solver every separate scalar
+    # transcendental or division of the leader is a kernel of its own per stage, which
+    # costs as much as a follower kernel at ~1,000 followers.
+    angles = jnp.stack([inc, theta])
+    s, c = jnp.sin(angles), jnp.cos(angles)
+    return s[0], c[0], s[1], c[1]
+
+
+def _reciprocals(r, h):
+    """1/r and 1/h, in one division (see _sin_cos); every other power of r and h the
+    leader and follower equations need is a product of these."""
+    inv = 1 / jnp.stack([r, h])
+    return inv[0], inv[1]
+
+
 def leader_terms(leader: Float[ArrayLike, "6"], body: Body) -> LeaderTerms:
     """Frame angular velocity and acceleration for a J2 leader state (r, vx, h, raan,
     inc, theta). These are the only leader quantities the follower equations need."""
     r, vx, h, _, inc, theta = leader
     k = body.k_j2
-    si, ci = jnp.sin(inc), jnp.cos(inc)
-    st, ct = jnp.sin(theta), jnp.cos(theta)
+    si, ci, st, ct = _sin_cos(inc, theta)
+    q, ih = _reciprocals(r, h)
+    q2 = q * q
+    q3, q4 = q2 * q, q2 * q2
+    q5 = q4 * q
     s2i = 2 * si * ci
-    w_x = -k * s2i * st / (h * r**3)
-    w_z = h / r**2
-    a_z = -2 * h * vx / r**3 - k * si**2 * (2 * st * ct) / r**5
+    w_x = -k * s2i * st * ih * q3
+    w_z = h * q2
+    a_z = -2 * h * vx * q3 - k * si**2 * (2 * st * ct) * q5
     a_x = (
-        -k * s2i * ct / r**5
-        + 3 * vx * k * s2i * st / (r**4 * h)
+        -k * s2i * ct * q5
+        + 3 * vx * k * s2i * st * q4 * ih
         # ~0.1 % of a_x, but dropping it costs metres over 20 orbits.
-        - 8 * k**2 * si**3 * ci * st**2 * ct / (r**6 * h**2)
+        - 8 * k**2 * si**3 * ci * st**2 * ct * (q3 * ih) ** 2
     )
     return LeaderTerms(r, vx, h, si, ci, st, ct, w_x, w_z, a_x, a_z)
 
@@ -68,13 +88,15 @@ def leader_derivative(leader: Float[ArrayLike, "6"], body: Body) -> Float[Array,
     """d/dt of a J2 leader state (r, vx, h, raan, inc, theta); shape (6,)."""
     r, vx, h, _, inc, theta = leader
     k = body.k_j2
-    si, ci = jnp.sin(inc), jnp.cos(inc)
-    st, ct = jnp.sin(theta), jnp.cos(theta)
-    d_vx = h**2 / r**3 - body.mu / r**2 - k / r**4 * (1 - 3 * si**2 * st**2)
-    d_h = -k * si**2 * (2 * st * ct) / r**3
-    d_raan = -2 * k * ci * st**2 / (h * r**3)
-    d_inc = -k * (2 * si * ci) * (2 * st * ct) / (2 * h * r**3)
-    d_theta = h / r**2 + 2 * k * ci**2 * st**2 / (h * r**3)
+    si, ci, st, ct = _sin_cos(inc, theta)
+    q, ih = _reciprocals(r, h)
+    q2 = q * q
+    q3 = q2 * q
+    d_vx = h**2 * q3 - body.mu * q2 - k * q2 * q2 * (1 - 3 * si**2 * st**2)
+    d_h = -k * si**2 * (2 * st * ct) * q3
+    d_raan = -2 * k * ci * st**2 * ih * q3
+    d_inc = -k * (2 * si * ci) * (2 * st * ct) * (0.5 * ih * q3)
+    d_theta = h * q2 + 2 * k * ci**2 * st**2 * ih * q3
     return jnp.stack([vx, d_vx, d_h, d_raan, d_inc, d_theta])
 
 
@@ -118,7 +140,11 @@ def follower_derivative(
     d = x * (2 * r + x) + y**2 + z**2
     z_leader = r * si * st
     dz_eci = x * si * st + y * si * ct + z * ci
-    inv_r3, inv_r5, inv_r7 = r**-3, r**-5, r**-7
+    # The same division as leader_terms' (XLA computes it once).
+    q = _reciprocals(r, terms.h)[0]
+    inv_r3 = q**3
+    inv_r5 = inv_r3 * q * q
+    inv_r7 = inv_r5 * q * q
     g3, g5, g7 = _inv_pow_diffs(r, d)
     eta2 = mu * inv_r3 + k * inv_r5 - 5 * k * z_leader**2 * inv_r7
     # eta_j^2 - eta^2 and zeta_j - zeta, expanded around the leader.

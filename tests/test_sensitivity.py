@@ -23,9 +23,11 @@ TS = np.linspace(0.0, PERIOD, 4)
 # Central-difference steps: small against the 7000 km nonlinearity scale, large against
 # the solver's ~1e-11 relative noise.
 REL_STEP = np.array([1e-2, 1e-2, 1e-2, 1e-5, 1e-5, 1e-5])
-# The inclination step is 1e-5 rad: at 1e-6 the differences carry the adaptive solve's
-# noise at 1.5e-6 of the column (measured with the fused solver; 4e-8 at 1e-5).
-LEADER_STEP = np.array([1e-2, 1e-5, 1e-1, 1e-6, 1e-5, 1e-6])
+# The inclination and argument-of-latitude steps are 1e-5 rad: at 1e-6 the differences
+# carry the adaptive solve's noise, which grows as 1/step (measured, fused solver, theta
+# column of d rel / d leader: 8e-6 of the column at 5e-7, 3.4e-6 at 1e-6, 1.9e-7 at
+# 3e-6, 3.4e-8 at 1e-5, 2.8e-8 at 1e-4; inclination 1.5e-6 at 1e-6, 4e-8 at 1e-5).
+LEADER_STEP = np.array([1e-2, 1e-5, 1e-1, 1e-6, 1e-5, 1e-5])
 
 
 def _body(**changes):
