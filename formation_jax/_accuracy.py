@@ -123,6 +123,15 @@ def calibration_followers(leader0, rel, t0, t1, body):
 _select = jax.jit(calibration_followers)
 
 
+@jax.jit
+def _calibration_inputs(leader0, rel, ts, body):
+    """The followers to calibrate on, their states and the calibration's output times,
+    in one dispatch (compiled per N and T, but tiny): done eagerly, the indexing alone
+    cost ~2 ms a call."""
+    idx = calibration_followers(leader0, rel, ts[0], ts[-1], body)
+    return idx, rel[idx], calibration_times(ts)
+
+
 def _subset_disturbance(disturbance, idx):
     if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
         return disturbance
@@ -208,9 +217,9 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
     module does not import propagate's). Not differentiated: the inputs are cut from
     the graph, so gradients of a propagation see fixed tolerances."""
     stop = functools.partial(jax.tree.map, lambda x: jax.lax.stop_gradient(x)
-                             if eqx.is_array(x) else x)
+                             if isinstance(x, jax.core.Tracer) else x)
     leader0, rel, ts, body = stop((leader0, rel, ts, body))
-    idx = _select(leader0, rel, ts[0], ts[-1], body)
+    idx, rel_cal, ts_cal = _calibration_inputs(leader0, rel, ts, body)
     if solver is None:
         # The formation solver's default is the fused Dopri8; its kernel boundaries pay
         # off from hundreds of followers, while on the calibration's four diffrax's own
@@ -219,5 +228,5 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
         # against 14.1 ms a call, 3.2 s against 5.8 s to compile).
         solver = diffrax.Dopri8()
     disturbance = stop(_subset_disturbance(disturbance, idx))
-    return _calibrate(solve, leader0, rel[idx], calibration_times(ts), body, solver, max_steps,
+    return _calibrate(solve, leader0, rel_cal, ts_cal, body, solver, max_steps,
                       dt0, disturbance, jnp.asarray(accuracy, rel.dtype), host_checked)

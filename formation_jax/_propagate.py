@@ -342,7 +342,7 @@ def check_relative(rel0, leader0, body, name="rel0"):
     check_last_axis(rel0, 6, name, max_ndim=2)
     xp = array_namespace(rel0, leader0, body.radius)
     vals = require_finite(host_values(rel0) if xp is np else rel0, name)
-    r = host_values(leader0[0]) if xp is np else leader0[0]
+    r = host_values(leader0)[0] if xp is np else leader0[0]
     r_f = xp.sqrt((r + vals[..., 0]) ** 2 + vals[..., 1] ** 2 + vals[..., 2] ** 2)
     vals = require(
         vals, r_f <= body.radius, f"{name}: follower is inside the body, radius r_j (km)", shown=r_f
