@@ -76,7 +76,11 @@ def test_gradient_wrt_thrust_values():
                                     per_follower=("values",))
         return _final_position(leader0, rel0, ts, d)
 
-    _check_grad(f, jnp.asarray(2e-8), 1e-9, 1e-6)
+    # Reverse mode on one projection of the final position, not jax.jacrev of all three
+    # components, which vmaps the backward pass and compiles longer (this test, idle
+    # machine: 105 s against 132 s).
+    w = jnp.array([0.3, -1.1, 0.7])
+    _check_grad(lambda v: w @ f(v), jnp.asarray(2e-8), 1e-9, 1e-6, jac=jax.grad)
 
 
 def test_stm_takes_a_disturbance():
