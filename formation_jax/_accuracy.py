@@ -119,15 +119,11 @@ def calibration_followers(leader0, rel, t0, t1, body):
     return jnp.concatenate([widest, growing])
 
 
-# Compiled per N, but tiny; the calibration solve itself sees CAL_FOLLOWERS only.
-_select = jax.jit(calibration_followers)
-
-
 @jax.jit
 def _calibration_inputs(leader0, rel, ts, body):
     """The followers to calibrate on, their states and the calibration's output times,
-    in one dispatch (compiled per N and T, but tiny): done eagerly, the indexing alone
-    cost ~2 ms a call."""
+    in one dispatch (compiled per N and T, but tiny; the calibration solve itself sees
+    CAL_FOLLOWERS only): done eagerly, the indexing alone took ~2 ms a call (cProfile)."""
     idx = calibration_followers(leader0, rel, ts[0], ts[-1], body)
     return idx, rel[idx], calibration_times(ts)
 
@@ -221,11 +217,11 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
     leader0, rel, ts, body = stop((leader0, rel, ts, body))
     idx, rel_cal, ts_cal = _calibration_inputs(leader0, rel, ts, body)
     if solver is None:
-        # The formation solver's default is the fused Dopri8; its kernel boundaries pay
-        # off from hundreds of followers, while on the calibration's four diffrax's own
-        # Dopri8 (same tableau and controller, so the same steps and errors) runs
-        # faster and compiles in about half the time (measured, LEO, N = 2,000: 11.8 ms
-        # against 14.1 ms a call, 3.2 s against 5.8 s to compile).
+        # The formation solver's default is the fused Dopri8. On the calibration's four
+        # followers diffrax's own Dopri8 (same tableau and controller, so the same steps
+        # and errors) compiles in about half the time (3.2 s against 5.8 s, LEO,
+        # N = 2,000) and costs ~1 ms more a call (the three probes: 10.4-11.0 ms against
+        # 9.7 ms with the fused step, same process, 2026-12-18).
         solver = diffrax.Dopri8()
     disturbance = stop(_subset_disturbance(disturbance, idx))
     return _calibrate(solve, leader0, rel_cal, ts_cal, body, solver, max_steps,

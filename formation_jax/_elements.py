@@ -139,9 +139,15 @@ def leader_elements(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
     leader = jnp.asarray(leader)
     check_last_axis(leader, 6, "leader")
     r, vx, h, raan, inc, theta = jnp.moveaxis(leader, -1, 0)
-    e_cos = h**2 / (body.mu * r) - 1
-    e_sin = vx * h / body.mu
+    e_cos, e_sin, a = orbit_shape(r, vx, h, body.mu)
     e = jnp.hypot(e_cos, e_sin)
     nu = jnp.arctan2(e_sin, e_cos)
-    a = h**2 / (body.mu * (1 - e**2))
     return a, e, inc, raan, _wrap(theta - nu), nu
+
+
+def orbit_shape(r, vx, h, mu):
+    """(e cos nu, e sin nu, a (km)) of the osculating orbit from r (km), vx (km/s), h
+    (km^2/s); plain arithmetic, so numpy floats give numpy floats (no dispatch)."""
+    e_cos = h**2 / (mu * r) - 1
+    e_sin = vx * h / mu
+    return e_cos, e_sin, h**2 / (mu * (1 - (e_cos**2 + e_sin**2)))

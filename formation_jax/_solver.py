@@ -47,6 +47,7 @@ from ._dynamics import (
     leader_derivative,
     leader_terms,
 )
+from ._elements import orbit_shape
 from ._validate import check_atol, check_dt0, check_max_steps, check_rtol
 
 # Defaults chosen by tests/test_accuracy.py and docs in README ("Accuracy and cost"):
@@ -245,11 +246,10 @@ def reverse_checkpoints(ts, leader0, rtol, body: Body = EARTH) -> int:
         return cap
     ts = np.asarray(ts, dtype=float)
     if _concrete(leader0):
-        # In numpy: leader_mean_motion's eager jnp operations cost ~2 ms a call.
+        # On numpy floats: leader_mean_motion's eager jnp operations cost ~2 ms a call.
         r, vx, h = np.asarray(leader0, float)[:3]
         mu = float(body.mu)
-        e2 = (h**2 / (mu * r) - 1) ** 2 + (vx * h / mu) ** 2
-        a = h**2 / (mu * (1 - e2))
+        a = orbit_shape(r, vx, h, mu)[2]
         period = 2 * np.pi * np.sqrt(a**3 / mu) if a > 0 else np.nan
     else:
         # Under a user's grad or jit: no orbit with its perigee above the surface is

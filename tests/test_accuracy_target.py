@@ -105,7 +105,7 @@ def test_drifting_followers_are_calibrated_on():
     assert sep[-1, 5:].min() > 1.5 * sep[-1, :5].max()  # the drifters end up the widest
     leader0 = fj.leader_from_eci(r_l, v_l)
     rel0 = fj.relative_from_eci(r_l, v_l, r_f, v_f)
-    chosen = np.asarray(_accuracy._select(leader0, rel0, ts[0], ts[-1], fj.EARTH))
+    chosen = np.asarray(_accuracy.calibration_followers(leader0, rel0, ts[0], ts[-1], fj.EARTH))
     assert len(set(chosen.tolist()) & {5, 6, 7}) >= 2, chosen
     traj = fj.propagate(leader0, rel0, ts)
     err = _worst_error(traj, truth)
