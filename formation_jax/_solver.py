@@ -27,6 +27,7 @@ independent solve per device.
 """
 
 import dataclasses
+import functools
 import math
 from typing import Any, ClassVar
 
@@ -603,21 +604,120 @@ def _replayed_stages(inputs, made_jump, second_order):
 @_replayed_stages.def_fwd
 def _replayed_stages_fwd(perturbed, inputs, made_jump, second_order):
     del perturbed
-    # The residuals are the inputs, which the backward pass has anyway.
-    return _stages(inputs, made_jump, second_order), None
+    out = _stages(inputs, made_jump, second_order)
+    # The residuals are the stage derivatives, an output anyway; the backward pass has
+    # the inputs.
+    return out, out[2]
 
 
 @_replayed_stages.def_bwd
-def _replayed_stages_bwd(residuals, grad_out, perturbed, inputs, made_jump, second_order):
-    del residuals, perturbed
-    out, vjp = eqx.filter_vjp(lambda x: _stages(x, made_jump, second_order), inputs)
-    # Outputs that were not differentiated come as None.
-    grad_out = jax.tree.map(
-        lambda g, o: jnp.zeros_like(o) if g is None else g, grad_out, out,
-        is_leaf=lambda x: x is None,
+def _replayed_stages_bwd(ks, grad_out, perturbed, inputs, made_jump, second_order):
+    del perturbed
+    return _stages_adjoint(inputs, made_jump, second_order, ks, grad_out)
+
+
+def _tableau():
+    """Dopri8's tableau over its 14 stages as numpy arrays: a (14, 14), lower
+    triangular (row i: the weights of the stage derivatives in stage i's state), c (14,)
+    and b_error (14,)."""
+    tableau = diffrax.Dopri8.tableau
+    stages = len(tableau.c) + 1
+    a = np.zeros((stages, stages))
+    for i, row in enumerate(tableau.a_lower, start=1):
+        a[i, : len(row)] = row
+    c = np.concatenate([[0.0], np.asarray(tableau.c, float)])
+    return a, c, np.asarray(tableau.b_error, float)
+
+
+def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out):
+    """Cotangent of `inputs` for the cotangent `grad_out` of `_stages`' outputs (y1, error
+    estimate, stage derivatives `ks`; None where not differentiated).
+
+    The adjoint of the Runge-Kutta step, written out: stage i's state is
+    y_i = y0 + dt sum_j a_ij k_j and k_i = f(t0 + c_i dt, y_i), so, from the last stage
+    to the first, the cotangent of k_i (its own, plus dt a_mi times that of every later
+    stage's state y_m) goes through the field's vjp at y_i to y_i's, which is handed on
+    to y0, dt and the earlier k_j. The stages run in a loop, so the program holds one
+    field vjp, not one per stage. Linearizing the written-out step instead (14 fields,
+    each in its kernel-boundary `lax.cond`) made `jax.grad` of `propagate` take 2.7x
+    longer to trace and compile at 2,000 followers and 3.7x at one; its gradient ran
+    1.13x faster at 2,000 and 7x slower at one, with 1.7x the memory (see
+    benchmarks/README.md, 2026-12-22). The field is linearized at the y_i re-formed from
+    `ks`; the steps themselves, and so the step sizes, are the forward's (see
+    `_replayed_stages`).
+    """
+    terms, t0, t1, y0, args, solver_state = inputs
+    a_np, c_np, b_err_np = _tableau()
+    last = a_np.shape[0] - 1
+    dtype = jnp.result_type(*jax.tree.leaves(y0))
+    a, c, b_err = (jnp.asarray(x, dtype) for x in (a_np, c_np, b_err_np))
+    dt = t1 - t0
+    diff, static = eqx.partition((terms, args), eqx.is_inexact_array)
+
+    def field(t, y, diff):
+        terms, args = eqx.combine(diff, static)
+        f = terms.vf(t, y, args)
+        if second_order:
+            return FormationState(f.leader, (*y.relative[3:], *f.relative[3:]))
+        return f
+
+    def dot(u, v):
+        return sum(jnp.sum(x * z) for x, z in zip(jax.tree.leaves(u), jax.tree.leaves(v),
+                                                   strict=True))
+
+    def weigh(row, stacked):
+        # sum_j row[j] stacked[j], leaf by leaf.
+        return jax.tree.map(lambda x: jnp.tensordot(row, x, axes=1), stacked)
+
+    def column(w, like):
+        return w.reshape(-1, *[1] * like.ndim)
+
+    ks = jax.tree.map(lambda *k: jnp.stack(k), *ks)
+    g_y1, g_err, g_ks = jax.tree.map(
+        lambda g, o: jax.tree.map(jnp.zeros_like, o) if g is None else g, grad_out,
+        (y0, y0, tuple(solver_state for _ in range(last + 1))), is_leaf=lambda x: x is None,
     )
-    (grad_inputs,) = vjp(grad_out)
-    return grad_inputs
+    # y_error = dt sum_j b_err[j] k_j.
+    k_bar = jax.tree.map(lambda e, *g: jnp.stack(g) + dt * column(b_err, e) * e, g_err, *g_ks)
+    dt_bar = dot(weigh(b_err, ks), g_err)
+
+    def spread(row, y_bar, k_bar, dt_bar):
+        # The cotangent of a stage state y0 + dt sum_j row[j] k_j, handed on to the k_j
+        # and to dt (y0's share is added by the caller).
+        dt_bar = dt_bar + dot(weigh(row, ks), y_bar)
+        k_bar = jax.tree.map(lambda kb, yb: kb + dt * column(row, yb) * yb, k_bar, y_bar)
+        return k_bar, dt_bar
+
+    # y1 is the last stage's state (first same as last).
+    k_bar, dt_bar = spread(a[last], g_y1, k_bar, dt_bar)
+    add = functools.partial(jax.tree.map, jnp.add)
+    zeros = functools.partial(jax.tree.map, jnp.zeros_like)
+
+    def backward(j, carry):
+        i = last - j
+        k_bar, dt_bar, y0_bar, t0_bar, diff_bar = carry
+        y_i = jax.tree.map(lambda y, w: y + dt * w, y0, weigh(a[i], ks))
+        _, vjp = jax.vjp(field, t0 + c[i] * dt, y_i, diff)
+        t_bar, y_bar, d_bar = vjp(jax.tree.map(lambda kb: kb[i], k_bar))
+        k_bar, dt_bar = spread(a[i], y_bar, k_bar, dt_bar + c[i] * t_bar)
+        return k_bar, dt_bar, add(y0_bar, y_bar), t0_bar + t_bar, add(diff_bar, d_bar)
+
+    k_bar, dt_bar, y0_bar, t0_bar, diff_bar = jax.lax.fori_loop(
+        0, last, backward, (k_bar, dt_bar, g_y1, jnp.zeros_like(t0), zeros(diff))
+    )
+    # Stage 0: the field at (t0, y0) after a jump, else the solver state carried over.
+    k0_bar = jax.tree.map(lambda kb: kb[0], k_bar)
+
+    def jumped():
+        _, vjp = jax.vjp(field, t0, y0, diff)
+        return vjp(k0_bar)
+
+    t_bar, y_bar, d_bar = jax.lax.cond(
+        made_jump, jumped, lambda: (jnp.zeros_like(t0), zeros(y0), zeros(diff))
+    )
+    state_bar = jax.tree.map(lambda k: jnp.where(made_jump, jnp.zeros_like(k), k), k0_bar)
+    terms_bar, args_bar = add(diff_bar, d_bar)
+    return (terms_bar, t0_bar + t_bar - dt_bar, dt_bar, add(y0_bar, y_bar), args_bar, state_bar)
 
 
 def chunk_layout(n: int, chunk: int = CHUNK, parts: int = 1) -> tuple[int, int]:

@@ -1,7 +1,10 @@
 """The fused formation solver: against diffrax's own Dopri8 and the ECI truth, over
 chunks of followers and over devices (tests/conftest.py gives the CPU two devices)."""
 
+import functools
+
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -188,3 +191,94 @@ def test_surface_time_of_a_follower_in_a_later_chunk(small_chunks):
     traj = fj.propagate(leader0, rel0, ts, throw=False)
     hit = np.isfinite(np.asarray(traj.surface_time))
     assert hit.tolist() == [False, False, False, False, True]
+
+
+def _plain_dopri8_step(vf, t0, t1, y0, args, f0):
+    """One Dopri8 step written plainly (no kernel boundaries): y1, error, stages."""
+    tab = diffrax.Dopri8.tableau
+    dt = t1 - t0
+    ks = [f0]
+
+    def combine(weights, y, *k):
+        # Dopri8's rows of a are shorter than the stage list only by the stages to come.
+        return y + dt * sum(float(w) * kj for w, kj in zip(weights, k, strict=True))
+
+    for row, c in zip(tab.a_lower, tab.c, strict=True):
+        y = jax.tree.map(functools.partial(combine, row), y0, *ks)
+        ks.append(vf(t0 + float(c) * dt, y, args))
+    err = jax.tree.map(lambda *k: combine(tab.b_error, 0.0, *k), *ks)
+    return y, err, tuple(ks)
+
+
+def _toy_field(t, y, args):
+    """A nonlinear, time-dependent field on the solver's state with array parameters:
+    cheap to compile, unlike the formation field written out 14 times."""
+    from formation_jax._dynamics import FormationState
+
+    p, q = args
+    x = y.relative
+    rel = tuple(q[k] * jnp.sin(x[(k + 1) % 6]) * x[k] + p[k % 3] * jnp.cos(t) * x[(k + 2) % 6]
+                for k in range(6))
+    return FormationState(-p[0] * y.leader + jnp.sin(q[1] * t) * y.leader ** 2, rel)
+
+
+@pytest.mark.parametrize("second_order, made_jump", [(True, False), (False, True)])
+def test_step_backward_pass_matches_autodiff(second_order, made_jump):
+    # The checkpointed step's backward pass is the Runge-Kutta adjoint written out over
+    # a loop of stages. Reference: JAX's reverse mode of a plain Dopri8 step written
+    # here. The field depends on time and on parameters (args); every output (y1, the
+    # error estimate, all 14 stage derivatives) gets a random cotangent, as with dense
+    # output. The full solve's gradients are checked against finite differences above.
+    from formation_jax._dynamics import FormationState
+
+    rng = np.random.default_rng(4)
+    y0 = FormationState(jnp.asarray(rng.normal(size=6)),
+                        tuple(jnp.asarray(rng.normal(size=5)) for _ in range(6)))
+    terms = diffrax.ODETerm(_toy_field)
+    args = (jnp.asarray([0.3, -0.2, 0.5]), jnp.asarray(rng.normal(size=6)))
+    t0, t1 = jnp.asarray(0.2), jnp.asarray(0.5)
+    # Not the field at t0: without a jump, stage 0's cotangent goes to the solver state.
+    state = jax.tree.map(lambda x: 1.01 * x, terms.vf(t0, y0, args))
+    inputs = (terms, t0, t1, y0, args, state)
+
+    def plain(inputs):
+        terms, t0, t1, y0, args, state = inputs
+
+        def vf(t, y, args):
+            f = terms.vf(t, y, args)
+            if second_order:  # the solver's own velocities for the position rates
+                return FormationState(f.leader, (*y.relative[3:], *f.relative[3:]))
+            return f
+
+        return _plain_dopri8_step(vf, t0, t1, y0, args, vf(t0, y0, args) if made_jump else state)
+
+    jump = jnp.asarray(made_jump)
+    shapes = eqx.filter_eval_shape(_solver._stages, inputs, jump, second_order)
+    keys = iter(jax.random.split(jax.random.key(3), len(jax.tree.leaves(shapes))))
+    g = jax.tree.map(lambda o: jax.random.normal(next(keys), o.shape, o.dtype), shapes)
+
+    @eqx.filter_jit
+    def solver_step(inputs, g):
+        out = _solver._stages(inputs, jump, second_order)
+        return out, _solver._stages_adjoint(inputs, jump, second_order, out[2], g)
+
+    out, got = solver_step(inputs, g)
+    # The reference runs op by op: XLA took ~7 minutes to compile it (the written-out
+    # step's transpose; the loop adjoint above compiles in seconds).
+    want_out, vjp = eqx.filter_vjp(plain, inputs)
+    (want,) = vjp(g)
+    (y1, err, ks), (want_y1, want_err, want_ks) = out, want_out
+    for w_, o_ in zip(jax.tree.leaves((want_y1, want_ks)), jax.tree.leaves((y1, ks)),
+                      strict=True):
+        np.testing.assert_allclose(o_, w_, rtol=1e-13, atol=1e-13 * np.max(np.abs(w_)))
+    # The error estimate is a difference of near-equal sums: rounding relative to dt |k|.
+    for w_, o_, k_ in zip(jax.tree.leaves(want_err), jax.tree.leaves(err),
+                          jax.tree.leaves(ks[-1]), strict=True):
+        np.testing.assert_allclose(o_, w_, rtol=0, atol=1e-13 * 0.3 * np.max(np.abs(k_)))
+    want_leaves, got_leaves = jax.tree.leaves(want), jax.tree.leaves(got)
+    # The parameters, the times, y0 and the solver state.
+    assert len(got_leaves) == len(want_leaves) == 2 + 2 + 7 + 7
+    for w_, g_ in zip(want_leaves, got_leaves, strict=True):
+        np.testing.assert_allclose(g_, w_, rtol=1e-10, atol=1e-12 * np.max(np.abs(w_)))
+    state_bar = jax.tree.leaves(got[5])
+    assert all(float(jnp.max(jnp.abs(x))) == 0 for x in state_bar) == made_jump
