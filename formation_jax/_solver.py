@@ -498,8 +498,9 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
 
     `checkpointed=True` is for reverse mode through
     `diffrax.RecursiveCheckpointAdjoint` (`propagate` sets it there): the step's
-    backward pass then re-runs the step itself, so every step the checkpointed loop
-    recomputes has the forward's step sizes. It makes the step reverse-mode only (no
+    recomputation then runs the step itself, so every step the checkpointed loop
+    recomputes has the forward's step sizes, and its backward pass is the step's
+    Runge-Kutta adjoint over a loop of stages. It makes the step reverse-mode only (no
     `jax.jvp`), so it is off by default.
     """
 
@@ -595,7 +596,8 @@ def _stages(inputs, made_jump, second_order=False):
 # at 9651.3 s), and gradients were off by percents (20x at other tolerances).
 # diffrax.Dopri8's recomputed steps also differ from its forward's, but agree between
 # sweeps (seen, not explained). Here the recomputation runs the plain step, the
-# forward's own computation, and the step is linearized only in its own backward pass.
+# forward's own computation, and the step's backward pass is its Runge-Kutta adjoint
+# (`_stages_adjoint`), evaluated at the stages that computation produced.
 @eqx.filter_custom_vjp
 def _replayed_stages(inputs, made_jump, second_order):
     return _stages(inputs, made_jump, second_order)
