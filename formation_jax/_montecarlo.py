@@ -248,73 +248,104 @@ def _draw(index, key, sampler, leader0, rel0, body):
     return jnp.where(ok_in, leader_s, leader0), jnp.where(ok_in, rel_s, rel0), ok_in
 
 
-def _outcome(ok_in, solved, leader, rel, body):
-    """Failure code, separations `(T, N)`, each follower's closest approach to the leader
-    `(N,)` and the closest pair of followers (scalar) of one sample, from its leader
-    `(T, 6)` and relative states `(T, N, 6)`."""
-    finite = jnp.all(jnp.isfinite(rel)) & jnp.all(jnp.isfinite(leader))
-    r_l = leader[:, 0]
-    r_f = jnp.sqrt((r_l[:, None] + rel[..., 0]) ** 2 + rel[..., 1] ** 2 + rel[..., 2] ** 2)
-    above = jnp.all(r_l > body.radius) & jnp.all(r_f > body.radius)
+# The chunk's per-sample outputs are laid out sample-minor: `rel6` `(6, T, N, C)` (the
+# six components, output times, followers, samples), `sep` `(T, N, C)`. Every statistic
+# then reduces over the contiguous last axis or works elementwise, and sums over the
+# components are written out term by term: XLA:CPU compiled the sample-major layout, and
+# `jnp.sum` / `jnp.linalg.norm` over a 3- or 6-long axis, to slow loops (the closest pair
+# of followers of a 1,024-sample chunk took ~300 ms as a broadcast (T, N, N) per sample,
+# 6 ms as the loop below; see benchmarks/README.md, 2026-12-22).
+
+
+def _outcome(ok_in, solved, r_l, leader_finite, rel6, body):
+    """Per sample of a chunk: failure code `(C,)`, separations `(T, N, C)`, each
+    follower's closest approach to the leader `(C, N)` and the closest pair of followers
+    `(C,)`, from `rel6` `(6, T, N, C)`, the leader's radius `r_l` `(T, 1, C)` or
+    `(T, 1, 1)`, whether its states are finite, `(C,)` or scalar, and whether the solve
+    succeeded, likewise."""
+    x, y, z = rel6[0], rel6[1], rel6[2]
+    finite = jnp.all(jnp.isfinite(rel6), axis=(0, 1, 2)) & leader_finite
+    r_f = jnp.sqrt((r_l + x) ** 2 + y**2 + z**2)
+    above = jnp.all(r_l > body.radius, axis=(0, 1)) & jnp.all(r_f > body.radius, axis=(0, 1))
     code = (
         jnp.where(ok_in, 0, FAIL_INPUT)
         | jnp.where(solved, 0, FAIL_SOLVER)
         | jnp.where(finite, 0, FAIL_NONFINITE)
         | jnp.where(above | ~finite, 0, FAIL_SURFACE)
     )
-    sep = jnp.linalg.norm(rel[..., :3], axis=-1)  # (T, N)
-    n = rel.shape[1]
+    sep = jnp.sqrt(x**2 + y**2 + z**2)
+    n, c = x.shape[1:]
     if n > 1:
-        rho = rel[..., :3]
-        d = jnp.linalg.norm(rho[:, :, None, :] - rho[:, None, :, :], axis=-1)
-        iu, ju = np.triu_indices(n, 1)
-        min_follower = jnp.min(d[:, iu, ju])
+        later = jnp.arange(n)[None, :, None]
+
+        def closer(i, best):
+            # Squared distances of follower i to every follower after it, (T, N, C).
+            d2 = sum((u - jax.lax.dynamic_slice_in_dim(u, i, 1, axis=1)) ** 2 for u in (x, y, z))
+            return jnp.minimum(best, jnp.min(jnp.where(later > i, d2, jnp.inf), axis=(0, 1)))
+
+        min_follower = jnp.sqrt(jax.lax.fori_loop(0, n - 1, closer,
+                                                  jnp.full((c,), jnp.inf, rel6.dtype)))
     else:
-        min_follower = jnp.asarray(jnp.inf, rel.dtype)
-    return code.astype(jnp.int32), sep, jnp.min(sep, axis=0), min_follower
+        min_follower = jnp.full((c,), jnp.inf, rel6.dtype)
+    return code.astype(jnp.int32), sep, jnp.min(sep, axis=0).T, min_follower
 
 
 def _one_sample(index, key, sampler, leader0, rel0, ts, body, options):
-    """One sample with its own leader and its own solve (leader dispersions)."""
+    """One sample with its own leader and its own solve (leader dispersions): relative
+    states `(T, N, 6)`, leader states `(T, 6)`, whether the solve succeeded, whether the
+    drawn initial state was valid."""
     leader_s, rel_s, ok_in = _draw(index, key, sampler, leader0, rel0, body)
     traj = propagate(leader_s, rel_s, ts, body=body, adjoint="forward", throw=False, **options)
-    code, sep, min_leader, min_follower = _outcome(ok_in, traj.succeeded, traj.leader,
-                                                   traj.relative, body)
-    return traj.relative, sep, code, min_leader, min_follower
+    return traj.relative, traj.leader, traj.succeeded, ok_in
 
 
-def _tile_followers(disturbance, copies):
-    """The per-follower leaves of a `FormationDisturbance` repeated `copies` times along
-    their follower axis, for a formation of `copies` samples of the N followers."""
+def _vmapped_solve(index, key, sampler, leader0, rel0, ts, body, options):
+    """Samples `index` `(C,)`, each with its own leader and solve, as `_shared_solve`'s
+    outputs (`solved` always true: failures are per sample, in `code`)."""
+    rel, leader, solved, ok_in = jax.vmap(_one_sample, in_axes=(0,) + (None,) * 7)(
+        index, key, sampler, leader0, rel0, ts, body, options
+    )
+    rel6 = jnp.moveaxis(rel, (0, 3), (3, 0))  # (C, T, N, 6) -> (6, T, N, C)
+    r_l = jnp.moveaxis(leader[..., 0], 0, 1)[:, None, :]
+    leader_finite = jnp.all(jnp.isfinite(leader), axis=(1, 2))
+    code, sep, min_leader, min_follower = _outcome(ok_in, solved, r_l, leader_finite, rel6, body)
+    return rel6, sep, code, min_leader, min_follower, jnp.asarray(True)
+
+
+def _repeat_followers(disturbance, copies):
+    """The per-follower leaves of a `FormationDisturbance` with each follower's entry
+    repeated `copies` times, for a formation ordered follower-major: follower j of
+    sample c at j * copies + c."""
     if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
         return disturbance
     followers = jax.tree_util.tree_map_with_path(
-        lambda p, x: jnp.tile(x, (copies,) + (1,) * (x.ndim - 1))
-        if disturbance._batched(p, x) else x,
+        lambda p, x: jnp.repeat(x, copies, axis=0) if disturbance._batched(p, x) else x,
         disturbance.followers,
     )
     return eqx.tree_at(lambda d: d.followers, disturbance, followers)
 
 
 def _shared_solve(index, key, sampler, leader0, rel0, ts, body, options):
-    """Samples `index` `(C,)` that share the leader `leader0`, as ONE formation of C * N
-    followers: one leader, one step sequence, one while loop. Per-sample outputs as
-    `_one_sample`, but `rel` `(T, C, N, 6)` and `sep` `(T, C, N)`, plus whether the
-    solve succeeded (a scalar: it is shared)."""
+    """Samples `index` `(C,)` that share the leader `leader0`, as ONE formation of N * C
+    followers: one leader, one step sequence, one while loop. Returns `rel6`
+    `(6, T, N, C)`, then `_outcome`'s outputs, then whether the solve succeeded (a
+    scalar: it is shared)."""
     _, rel_s, ok_in = jax.vmap(_draw, in_axes=(0,) + (None,) * 5)(
         index, key, sampler, leader0, rel0, body
     )
     c, n = rel_s.shape[:2]
     options = dict(options)
     if options.get("disturbance") is not None:
-        options["disturbance"] = _tile_followers(options["disturbance"], c)
-    traj = propagate(leader0, rel_s.reshape(c * n, 6), ts, body=body, adjoint="forward",
-                     throw=False, **options)
-    rel = traj.relative.reshape(ts.shape[0], c, n, 6)
-    code, sep, min_leader, min_follower = jax.vmap(
-        _outcome, in_axes=(0, None, None, 1, None), out_axes=(0, 1, 0, 0)
-    )(ok_in, traj.succeeded, traj.leader, rel, body)
-    return rel, sep, code, min_leader, min_follower, traj.succeeded
+        options["disturbance"] = _repeat_followers(options["disturbance"], c)
+    # Follower-major, so that the solution reshapes to the sample-minor layout.
+    rel_s = jnp.swapaxes(rel_s, 0, 1).reshape(n * c, 6)
+    traj = propagate(leader0, rel_s, ts, body=body, adjoint="forward", throw=False, **options)
+    rel6 = jnp.moveaxis(traj.relative.reshape(ts.shape[0], n, c, 6), -1, 0)
+    r_l = traj.leader[:, 0, None, None]
+    leader_finite = jnp.all(jnp.isfinite(traj.leader))
+    code, sep, min_leader, min_follower = _outcome(ok_in, traj.succeeded, r_l, leader_finite,
+                                                   rel6, body)
+    return rel6, sep, code, min_leader, min_follower, traj.succeeded
 
 
 # ------------------------------------------------------------------ running statistics
@@ -333,37 +364,38 @@ class _Running(eqx.Module):
 
 
 def _init_running(T, N, bins, dtype):
-    z = jnp.zeros((T, N), dtype)
+    # Every field its own buffer: the state is donated to the merge.
+    full = lambda v: jnp.full((T, N), v, dtype)  # noqa: E731
     return _Running(
         jnp.zeros((), dtype), jnp.zeros((T, N, 6), dtype), jnp.zeros((T, N, 6, 6), dtype),
-        z + jnp.inf, z - jnp.inf, z, z, jnp.zeros((), bool),
+        full(jnp.inf), full(-jnp.inf), full(0.0), full(0.0), jnp.zeros((), bool),
         jnp.zeros((T, N, bins + 2), jnp.int32),
     )
 
 
-def _merge(state: _Running, rel, sep, ok):
-    """Fold one chunk, `rel` `(T, C, N, 6)`, `sep` `(T, C, N)`, `ok` `(C,)`, into the
+def _merge(state: _Running, rel6, sep, ok):
+    """Fold one chunk, `rel6` `(6, T, N, C)`, `sep` `(T, N, C)`, `ok` `(C,)`, into the
     running statistics (Chan et al. parallel update)."""
-    w = ok.astype(rel.dtype)
-    # A failed sample may hold NaN, which a zero weight would not remove (0 * NaN).
-    rel = jnp.where(ok[None, :, None, None], rel, 0.0)
+    w = ok.astype(rel6.dtype)
     n_b = jnp.sum(w)
     safe_n_b = jnp.maximum(n_b, 1.0)
-    # Elementwise products summed over the sample axis: XLA:CPU fuses them into one
-    # reduction, 1.6x faster than the equivalent einsum (a batched matmul of 6 x C
-    # blocks after a transpose of the whole chunk).
-    mean_b = jnp.sum(w[None, :, None, None] * rel, axis=1) / safe_n_b
-    dev = rel - mean_b[:, None]
-    m2_b = jnp.sum(w[None, :, None, None, None] * dev[..., :, None] * dev[..., None, :], axis=1)
+    # A failed sample may hold NaN, which a zero weight would not remove (0 * NaN).
+    comps = [jnp.where(ok, rel6[k], 0.0) for k in range(6)]
+    means = [jnp.sum(u, axis=-1) / safe_n_b for u in comps]
+    devs = [jnp.where(ok, u - m[..., None], 0.0) for u, m in zip(comps, means, strict=True)]
+    # The 21 distinct products, each one reduction over the samples.
+    prods = {(i, j): jnp.sum(devs[i] * devs[j], axis=-1) for i in range(6) for j in range(i, 6)}
+    m2_b = jnp.stack([jnp.stack([prods[min(i, j), max(i, j)] for j in range(6)], -1)
+                      for i in range(6)], -2)
+    mean_b = jnp.stack(means, -1)
     n = state.count + n_b
     delta = mean_b - state.mean
     frac = jnp.where(n > 0, n_b / jnp.maximum(n, 1.0), 0.0)
     mean = state.mean + delta * frac
     m2 = state.m2 + m2_b + jnp.einsum("tni,tnj->tnij", delta, delta) * state.count * frac
 
-    okb = ok[None, :, None]
-    c_min = jnp.min(jnp.where(okb, sep, jnp.inf), axis=1)
-    c_max = jnp.max(jnp.where(okb, sep, -jnp.inf), axis=1)
+    c_min = jnp.min(jnp.where(ok, sep, jnp.inf), axis=-1)
+    c_max = jnp.max(jnp.where(ok, sep, -jnp.inf), axis=-1)
     sep_min = jnp.minimum(state.sep_min, c_min)
     sep_max = jnp.maximum(state.sep_max, c_max)
 
@@ -375,21 +407,21 @@ def _merge(state: _Running, rel, sep, ok):
     lo = jnp.where(set_now, c_min - pad, state.lo)
     hi = jnp.where(set_now, c_max + pad, state.hi)
     bins = state.hist.shape[-1] - 2
-    pos = (sep - lo[:, None]) / (hi - lo)[:, None] * bins
+    pos = (sep - lo[..., None]) / (hi - lo)[..., None] * bins
     b = jnp.where(pos < 0, 0, jnp.where(pos >= bins, bins + 1, 1 + jnp.floor(pos)))
     b = jnp.where(jnp.isfinite(pos), b, bins + 1).astype(jnp.int32)
-    T, _, N = sep.shape
+    T, N, _ = sep.shape
     t_idx = jnp.broadcast_to(jnp.arange(T)[:, None, None], sep.shape)
-    n_idx = jnp.broadcast_to(jnp.arange(N)[None, None, :], sep.shape)
-    hist = state.hist.at[t_idx, n_idx, b].add(jnp.broadcast_to(okb, sep.shape).astype(jnp.int32))
+    n_idx = jnp.broadcast_to(jnp.arange(N)[None, :, None], sep.shape)
+    hist = state.hist.at[t_idx, n_idx, b].add(jnp.broadcast_to(ok, sep.shape).astype(jnp.int32))
     return _Running(n, mean, m2, sep_min, sep_max, lo, hi, state.have_range | (n_b > 0), hist)
 
 
 @eqx.filter_jit
 def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options, chunk_size,
                mesh, shared):
-    """Per-sample outputs of one chunk, the sample axis sharded over `mesh`: `rel`
-    `(T, C, N, 6)`, `sep` `(T, C, N)`, `ok` `(C,)`, the replicated `(code, min_leader,
+    """Per-sample outputs of one chunk, the sample axis sharded over `mesh`: `rel6`
+    `(6, T, N, C)`, `sep` `(T, N, C)`, `ok` `(C,)`, the replicated `(code, min_leader,
     min_follower)`, and whether every solve succeeded. With `shared` (every sample has
     the leader `leader0`) each device solves its samples as one formation."""
     index = start + jnp.arange(chunk_size)
@@ -405,10 +437,11 @@ def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options,
             # check_vma=False: propagate's input checks are not replication-typed.
             local = jax.shard_map(
                 local, mesh=mesh, in_specs=P(axis),
-                out_specs=(P(None, axis), P(None, axis), P(axis), P(axis), P(axis), P(axis)),
+                out_specs=(P(None, None, None, axis), P(None, None, axis), P(axis), P(axis),
+                           P(axis), P(axis)),
                 check_vma=False,
             )
-        rel, sep, code, min_leader, min_follower, solved = local(index)
+        rel6, sep, code, min_leader, min_follower, solved = local(index)
         solved = jnp.all(solved)
     else:
         if mesh.devices.size > 1:
@@ -416,18 +449,16 @@ def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options,
             # solve. (jax.shard_map, with one while loop per device, compiled slower and
             # ran slower on CPU devices.) On one device the constraint only costs time.
             index = jax.lax.with_sharding_constraint(index, NamedSharding(mesh, P(axis)))
-        rel, sep, code, min_leader, min_follower = jax.vmap(
-            _one_sample, in_axes=(0,) + (None,) * 7
-        )(index, key, sampler, leader0, rel0, ts, body, options)
         # Failures are per sample here, and flagged in `code`.
-        rel, sep, solved = jnp.swapaxes(rel, 0, 1), jnp.swapaxes(sep, 0, 1), jnp.asarray(True)
+        rel6, sep, code, min_leader, min_follower, solved = _vmapped_solve(
+            index, key, sampler, leader0, rel0, ts, body, options)
     in_run = index < n_samples
     code = jnp.where(in_run, code, 0)
     ok = in_run & (code == 0)
     small = (code, min_leader, min_follower, solved)
     if mesh.devices.size > 1:
         small = jax.lax.with_sharding_constraint(small, NamedSharding(mesh, P()))
-    return rel, sep, ok, small
+    return rel6, sep, ok, small
 
 
 def _leader_is_nominal(sampler, key, leader0) -> bool:
@@ -454,8 +485,9 @@ def _leader_is_nominal(sampler, key, leader0) -> bool:
     return leader.shape == leader0.shape and bool(jnp.array_equal(leader, leader0))
 
 
-# Compiled on its own: fused into the chunk above it costs far more compile time.
-_merge_jit = jax.jit(_merge)
+# Compiled on its own: fused into the chunk above it costs far more compile time. The
+# running state is donated, so the histogram is updated in place, not copied per chunk.
+_merge_jit = jax.jit(_merge, donate_argnums=0)
 
 
 # ------------------------------------------------------------------------- result
@@ -717,12 +749,12 @@ def monte_carlo(
     for start in starts:
         args = (jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body, options,
                 chunk, mesh)
-        rel, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, shared)
+        rel6, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, shared)
         if shared and not bool(solved):
             # The chunk's one solve failed (e.g. max_steps, for a sample that falls
             # towards the centre): solved again sample by sample, only the culprits fail.
-            rel, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, False)
-        state = _merge_jit(state, rel, sep, ok)
+            rel6, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, False)
+        state = _merge_jit(state, rel6, sep, ok)
         stop = min(start + chunk, n_samples)
         codes[start:stop] = np.asarray(c)[: stop - start]
         min_leader[start:stop] = np.asarray(ml)[: stop - start]

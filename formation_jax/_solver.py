@@ -546,6 +546,13 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
         return y1, y_error, dense_info, ks[-1], diffrax.RESULTS.successful
 
 
+def _second_order_derivative(y, leader_rate, accelerations):
+    """The derivative of state `y` in the second-order layout: the relative positions'
+    rates are the state's own velocities, so the field supplies only the leader's rate
+    and the three (N,) accelerations."""
+    return FormationState(leader_rate, (*y.relative[3:], *accelerations))
+
+
 def _stages(inputs, made_jump, second_order=False):
     """(y1, error estimate, the stage derivatives) of one Dopri8 step."""
     terms, t0, t1, y0, args, solver_state = inputs
@@ -567,8 +574,7 @@ def _stages(inputs, made_jump, second_order=False):
                                  jax.eval_shape(evaluated, t, y)),
         )
         if second_order:
-            leader, accelerations = f
-            return FormationState(leader, (*y.relative[3:], *accelerations))
+            return _second_order_derivative(y, *f)
         return f
 
     ks = [f0]
@@ -660,7 +666,7 @@ def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out):
         terms, args = eqx.combine(diff, static)
         f = terms.vf(t, y, args)
         if second_order:
-            return FormationState(f.leader, (*y.relative[3:], *f.relative[3:]))
+            return _second_order_derivative(y, f.leader, f.relative[3:])
         return f
 
     def dot(u, v):
@@ -683,25 +689,26 @@ def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out):
     k_bar = jax.tree.map(lambda e, *g: jnp.stack(g) + dt * column(b_err, e) * e, g_err, *g_ks)
     dt_bar = dot(weigh(b_err, ks), g_err)
 
-    def spread(row, y_bar, k_bar, dt_bar):
-        # The cotangent of a stage state y0 + dt sum_j row[j] k_j, handed on to the k_j
-        # and to dt (y0's share is added by the caller).
-        dt_bar = dt_bar + dot(weigh(row, ks), y_bar)
+    def spread(row, weighed, y_bar, k_bar, dt_bar):
+        # The cotangent of a stage state y0 + dt * weighed, weighed = sum_j row[j] k_j,
+        # handed on to the k_j and to dt (y0's share is added by the caller).
+        dt_bar = dt_bar + dot(weighed, y_bar)
         k_bar = jax.tree.map(lambda kb, yb: kb + dt * column(row, yb) * yb, k_bar, y_bar)
         return k_bar, dt_bar
 
     # y1 is the last stage's state (first same as last).
-    k_bar, dt_bar = spread(a[last], g_y1, k_bar, dt_bar)
+    k_bar, dt_bar = spread(a[last], weigh(a[last], ks), g_y1, k_bar, dt_bar)
     add = functools.partial(jax.tree.map, jnp.add)
     zeros = functools.partial(jax.tree.map, jnp.zeros_like)
 
     def backward(j, carry):
         i = last - j
         k_bar, dt_bar, y0_bar, t0_bar, diff_bar = carry
-        y_i = jax.tree.map(lambda y, w: y + dt * w, y0, weigh(a[i], ks))
+        weighed = weigh(a[i], ks)
+        y_i = jax.tree.map(lambda y, w: y + dt * w, y0, weighed)
         _, vjp = jax.vjp(field, t0 + c[i] * dt, y_i, diff)
         t_bar, y_bar, d_bar = vjp(jax.tree.map(lambda kb: kb[i], k_bar))
-        k_bar, dt_bar = spread(a[i], y_bar, k_bar, dt_bar + c[i] * t_bar)
+        k_bar, dt_bar = spread(a[i], weighed, y_bar, k_bar, dt_bar + c[i] * t_bar)
         return k_bar, dt_bar, add(y0_bar, y_bar), t0_bar + t_bar, add(diff_bar, d_bar)
 
     k_bar, dt_bar, y0_bar, t0_bar, diff_bar = jax.lax.fori_loop(

@@ -274,7 +274,7 @@ def test_step_backward_pass_matches_autodiff(second_order, made_jump):
     # The error estimate is a difference of near-equal sums: rounding relative to dt |k|.
     for w_, o_, k_ in zip(jax.tree.leaves(want_err), jax.tree.leaves(err),
                           jax.tree.leaves(ks[-1]), strict=True):
-        np.testing.assert_allclose(o_, w_, rtol=0, atol=1e-13 * 0.3 * np.max(np.abs(k_)))
+        np.testing.assert_allclose(o_, w_, rtol=0, atol=1e-13 * float(t1 - t0) * np.max(np.abs(k_)))
     want_leaves, got_leaves = jax.tree.leaves(want), jax.tree.leaves(got)
     # The parameters, the times, y0 and the solver state.
     assert len(got_leaves) == len(want_leaves) == 2 + 2 + 7 + 7
