@@ -161,6 +161,7 @@ def test_bad_accuracy_arguments(kwargs, match):
         fj.propagate(leader0, rel0, ts, **kwargs)
 
 
+@pytest.mark.slow
 def test_under_jit_vmap_and_grad():
     """Traced inputs: the calibration is traced with them (no host values needed), its
     choice equals the eager one, and gradients see the chosen tolerance as fixed."""

@@ -117,6 +117,7 @@ def test_help_is_fast_and_imports_nothing_heavy():
         assert res.returncode == 0 and "--plot" in res.stdout
 
 
+@pytest.mark.slow
 def test_design_runs_without_matplotlib_and_writes_no_figure(tmp_path):
     """`design` on a plain install: no --plot, so matplotlib is never needed (it is
     blocked here), and no file is written."""

@@ -34,6 +34,7 @@ def _check_grad(f, p0, step, rtol, jac=jax.jacrev):
     assert np.abs(fd).max() > 0
 
 
+@pytest.mark.slow
 def test_gradient_wrt_ballistic_coefficient_and_j3():
     # Forward mode, one solve for both parameters (reverse mode is checked with the thrust
     # below and compiles about three times longer).

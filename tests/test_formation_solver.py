@@ -138,6 +138,7 @@ def test_gradient_through_chunks_matches_finite_differences(monkeypatch):
         assert abs(grad[j, k] - fd) < 1e-3 * abs(fd)
 
 
+@pytest.mark.slow
 def test_reverse_mode_with_few_checkpoints_matches_central_differences():
     # 3 checkpoints for ~37 steps: the backward pass recomputes most steps from
     # checkpoints. It gave gradients off by percents (one component 24.8 instead of

@@ -147,6 +147,7 @@ def _designed(cov, source, antithetic=False, broken=(-1, -1, -1, -1)):
                      *(jnp.asarray(b) for b in tuple(broken) + (-1,) * (4 - len(broken))))
 
 
+@pytest.mark.slow
 def test_second_order_mean_beats_linear_for_large_dispersions():
     cov = np.diag([2.0] * 3 + [2e-3] * 3) ** 2  # 2 km, 2 m/s
     sampler = _designed(cov, np.arange(1024), antithetic=True)

@@ -67,6 +67,7 @@ def test_backsolve_matches_central_differences(backsolve_grad):
     assert float(g_body.j2) == pytest.approx(fd_j2[0], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_backsolve_matches_default_adjoint(backsolve_grad):
     # Backsolve re-solves the formation backwards and integrates the continuous adjoint,
     # the default differentiates the discrete solve: equal to the solver's tolerance.

@@ -116,6 +116,7 @@ def test_vmap_over_followers_equals_loop():
     assert np.abs(np.asarray(batched - jnp.moveaxis(looped, 0, 1))[..., :3]).max() < 1e-9
 
 
+@pytest.mark.slow
 def test_vmap_over_scenarios_equals_loop():
     leaders = jnp.stack([_leader(), _leader(e=0.04, inc=1.7, nu=2.0), _leader(e=0.0, inc=0.02)])
 
@@ -230,6 +231,7 @@ def _check_against_fd(jac, jac_fd):
     assert err.max() < 1e-5, f"relative error per input {err}"
 
 
+@pytest.mark.slow
 def test_jacfwd_matches_finite_differences(grad_problem):
     x0, jac_fd = grad_problem
     jac = np.asarray(jax.jacfwd(_flat_problem("forward"))(x0))
