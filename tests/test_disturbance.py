@@ -51,6 +51,9 @@ def test_no_disturbance_is_the_j2_model_bit_for_bit():
         np.asarray(rel0))
 
 
+# Slow (24 s): the disturbed path against the J2 path, i.e. the library against itself;
+# the truth cases below check the disturbed path to 1 mm.
+@pytest.mark.slow
 def test_zero_thrust_takes_the_disturbed_path_and_matches_j2():
     r_l, v_l, r_f, v_f, ts, _ = _leo(n_orbits=2, n_times=9)
     leader0 = fj.leader_from_eci(r_l, v_l)
@@ -81,6 +84,13 @@ def _case(name):
         d = fj.FormationDisturbance(followers=fj.ConstantThrust(U_FOLLOWERS),
                                     per_follower=("u",))
         return d, None, [_thrust_ref(u) for u in U_FOLLOWERS], {}
+    if name == "thrust_leader_and_followers":
+        # Each thrust on its own is a slow case; together they take one compiled solve.
+        d = fj.FormationDisturbance(leader=fj.ConstantThrust(U_LEADER),
+                                    followers=fj.ConstantThrust(U_FOLLOWERS),
+                                    per_follower=("u",))
+        return (d, lambda t, r, v: ref.lvlh_to_eci_vector(r, v, U_LEADER),
+                [_thrust_ref(u) for u in U_FOLLOWERS], {})
     if name == "zonal_j3_j6_eccentric":
         d = fj.ZonalHarmonics()
         fa = lambda t, r, v, rl, vl: ref.zonal_accel(r)  # noqa: E731
@@ -109,8 +119,9 @@ def _case(name):
     raise KeyError(name)
 
 
-CASES = ["thrust_leader_only", "thrust_followers_only", "zonal_j3_j6_eccentric",
-         "drag_table_400km",
+CASES = ["thrust_leader_and_followers", "zonal_j3_j6_eccentric", "drag_table_400km",
+         pytest.param("thrust_leader_only", marks=pytest.mark.slow),
+         pytest.param("thrust_followers_only", marks=pytest.mark.slow),
          pytest.param("drag_exponential_still_air", marks=pytest.mark.slow)]
 
 

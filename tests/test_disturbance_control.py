@@ -100,8 +100,11 @@ def test_stm_takes_a_disturbance():
         fd = (plus - minus)[-1, 0] / (2 * dz[0, j])
         np.testing.assert_allclose(np.asarray(st.rel_rel[-1, 0, :, j]), np.asarray(fd),
                                    rtol=1e-5, atol=1e-7 * np.abs(fd).max())
-    plain = fj.stm(leader0, rel0, ts, wrt_leader=False)
-    assert np.abs(np.asarray(st.relative - plain.relative)).max() > 1e-6
+    # The nominal the matrices are taken along is the disturbed solution (the program the
+    # differences compiled). Drag and J3-J6 move it 3e-4 km from the J2-only one in this
+    # orbit (measured), so an stm that dropped the disturbance fails this by far.
+    nominal = fj.propagate(leader0, rel0, ts, disturbance=d, rtol=1e-11, atol=1e-12).relative
+    assert np.abs(np.asarray(st.relative)[-1] - np.asarray(nominal)[-1]).max() < 1e-9
 
 
 @pytest.mark.slow

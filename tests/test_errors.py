@@ -482,7 +482,13 @@ def test_relative_from_eci_names_its_arguments():
 
 
 def _transition():
-    return fj.stm(LEADER0, REL0, TS[:3])
+    # The covariance checks need a StateTransition, not a solve: well-conditioned random
+    # matrices (T = 3, N = 2) in place of fj.stm's, which would compile a variational solve.
+    rng = np.random.default_rng(4)
+    phi = np.eye(6) + 0.3 * rng.normal(size=(3, 2, 6, 6))
+    zeros = np.zeros((3, 2, 6))
+    return fj.StateTransition(jnp.asarray(TS[:3]), jnp.zeros((3, 6)), jnp.asarray(zeros),
+                              jnp.asarray(phi), jnp.asarray(phi), jnp.asarray(phi[:, 0]))
 
 
 def test_linear_covariance_rejects_nan_and_non_psd():

@@ -118,12 +118,18 @@ def test_reverse_mode_matches_forward_stm(transition):
     leader_T, rel_T = _prop()
     assert value == pytest.approx(np.sum(c * rel_T[-1]) + np.sum(d * leader_T[-1]), rel=1e-12)
 
-    # The same gradient with respect to J2 and mu, against forward mode.
-    d_leader, d_rel = body_sensitivity(LEADER0, REL0, TS, body=_body())
-    for field in ("j2", "mu", "radius"):
-        expect = float(np.sum(c * np.asarray(getattr(d_rel, field)[-1]))
-                       + np.sum(d * np.asarray(getattr(d_leader, field)[-1])))
-        assert float(getattr(g_body, field)) == pytest.approx(expect, rel=1e-10)
+    # The same gradient with respect to the body's constants, against central differences
+    # of the cost (j2 and mu: the steps of test_body_sensitivity_matches_central_differences;
+    # radius 1 km, whose truncation error is ~(1 km / 6378 km)^2 ~ 3e-8 relative).
+    # Differences, not body_sensitivity's forward mode: one compiled solve fewer.
+    def cost_of(field, v):
+        leader_T, rel_T = _prop(body=_body(**{field: v}))
+        return np.sum(c * rel_T[-1]) + np.sum(d * leader_T[-1])
+
+    for field, h in (("j2", 1e-6), ("mu", 1e-2), ("radius", 1.0)):
+        base = float(getattr(fj.EARTH, field))
+        fd = (cost_of(field, base + h) - cost_of(field, base - h)) / (2 * h)
+        assert float(getattr(g_body, field)) == pytest.approx(fd, rel=1e-6), field
 
 
 @pytest.mark.slow

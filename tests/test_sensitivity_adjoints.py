@@ -91,6 +91,10 @@ def test_checkpoint_count_follows_outputs_and_span():
     assert reverse_checkpoints(short, LEADER0, 1e-8) <= int(traced) <= 16 + 3 // 3
 
 
+# Slow (52 s): a cross-check of the library against itself; the STM is checked against
+# central differences in test_sensitivity.py, jacfwd through propagate in
+# test_errors.py::test_jacfwd_at_the_default_adjoint_says_what_to_do.
+@pytest.mark.slow
 def test_stm_equals_forward_mode_through_the_solver():
     # The variational solve takes the forward's steps, so its matrices are the derivative
     # of the same discrete solution that jacfwd through propagate(adjoint="forward")
