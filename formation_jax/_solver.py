@@ -564,15 +564,17 @@ def _stages(inputs, made_jump, second_order=False):
         f = terms.vf(t, y, args)
         return (f.leader, f.relative[3:]) if second_order else f
 
+    def not_finite(t, y):
+        return jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype),
+                            jax.eval_shape(evaluated, t, y))
+
     def field(t, y):
         # The predicate is always true for a finite step; XLA cannot prove it, so
-        # the field stays a computation of its own (see the module docstring).
-        f = jax.lax.cond(
-            jnp.isfinite(t),
-            lambda: evaluated(t, y),
-            lambda: jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype),
-                                 jax.eval_shape(evaluated, t, y)),
-        )
+        # the field stays a computation of its own (see the module docstring). The
+        # branches are the same two functions at every stage, taking (t, y) as
+        # operands: JAX's trace cache then traces the field once per step, not once
+        # per stage (13x less tracing; the compiled program is the same).
+        f = jax.lax.cond(jnp.isfinite(t), evaluated, not_finite, t, y)
         if second_order:
             return _second_order_derivative(y, *f)
         return f
