@@ -19,20 +19,36 @@ Printed: samples/s of each, the ratios (monte_carlo's throughput over the baseli
 aim >= 0.8), and the first chunk's compile time (first call of a one-chunk run minus a
 warm call of the same run; aim < 10 s). Times are the best of `--repeats` interleaved
 runs, float64, as wall clock and as this process's CPU time (user + system, all
-threads), which a busy machine disturbs less.
+threads), which a busy machine disturbs less. JAX gets one CPU device per core (`--devices`),
+as in bench_propagate.py: `monte_carlo` then solves one shard of each chunk per device, and
+`propagate` splits the batched formation between them.
 
 Run:  python benchmarks/bench_montecarlo.py            (20,000 samples; ~1 min)
       python benchmarks/bench_montecarlo.py --quick    (2,048 samples, a smoke test)
       python benchmarks/bench_montecarlo.py --leader   (adds the leader-dispersion case)
+      python benchmarks/bench_montecarlo.py --devices 1   (one CPU device, as before 2026-12-22)
 Needs only the core install.
 """
 
 import argparse
+import os
+import sys
 import time
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+
+def _devices_from_argv():
+    # jax_num_cpu_devices must be set before JAX creates its CPU client, i.e. before
+    # anything below touches an array, so it is read here and not from argparse later.
+    if "--devices" in sys.argv:
+        return int(sys.argv[sys.argv.index("--devices") + 1])
+    return os.cpu_count() or 1
+
+
+jax.config.update("jax_num_cpu_devices", _devices_from_argv())
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -106,6 +122,8 @@ def main():
     p.add_argument("--leader", action="store_true", help="also the leader-dispersion case")
     p.add_argument("--chunk", type=int, default=1024)
     p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--devices", type=int, default=None,
+                   help="CPU devices for JAX (jax_num_cpu_devices; default: os.cpu_count())")
     args = p.parse_args()
     n = 2048 if args.quick else 20_000
     repeats = args.repeats or (1 if args.quick else 3)
