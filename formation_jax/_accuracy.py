@@ -215,6 +215,10 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
     stop = functools.partial(jax.tree.map, lambda x: jax.lax.stop_gradient(x)
                              if isinstance(x, jax.core.Tracer) else x)
     leader0, rel, ts, body = stop((leader0, rel, ts, body))
+    # The constants as arrays of one dtype: Python floats would be static in the jitted
+    # calibration, so that an eager call (floats) and one under jax.grad (arrays) would
+    # compile it twice.
+    body = jax.tree.map(lambda x: jnp.asarray(x, rel.dtype), body)
     idx, rel_cal, ts_cal = _calibration_inputs(leader0, rel, ts, body)
     if solver is None:
         # The formation solver's default is the fused Dopri8. On the calibration's four

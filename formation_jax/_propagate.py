@@ -561,12 +561,22 @@ def propagate(
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             shards = _shard_devices(devices, rel.shape[0], host_checked)
-            with _in_graph_checks_off(host_checked):
-                if accuracy is not None:
+            if accuracy is not None:
+                # The calibration is traced without in-graph checks whatever its inputs:
+                # they are the user's, checked here or by the main solve, and a failed
+                # calibration solve only falls back to the tightest probe. It is then one
+                # program for eager calls and those under an eager jax.grad or jax.jvp:
+                # its inputs are cut from the graph, so they reach it as concrete values,
+                # and the program the eager call compiled serves (the quick start's
+                # jax.grad compiled it again, ~2 s). Under jax.jacfwd (a vmap) it is
+                # still compiled again: JAX's cache is keyed on the vmap's axis too.
+                with _in_graph_checks_off(True):
                     chosen = choose_tolerances(
                         _solve_nonlinear, leader0, rel, ts, body, solver, max_steps, dt0,
-                        disturbance, accuracy, host_checked,
+                        disturbance, accuracy, True,
                     )
+            with _in_graph_checks_off(host_checked):
+                if accuracy is not None:
                     rtol, atol = chosen.rtol, chosen.atol
                     if host_checked and float(rtol) <= RTOL_MIN * (1 + 1e-6):
                         warnings.warn(
