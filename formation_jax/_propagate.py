@@ -670,7 +670,9 @@ def _in_graph_checks_off(active: bool):
     version) nothing changes and the solve is merely not cacheable. Only the entry
     point's own eager call is traced this way: kernels that call `propagate` with
     traced inputs (the design loop, `stm`, `monte_carlo`) keep the checks, since a
-    nested trace made here would be reused by a user's jit of the same shapes.
+    nested trace made here would be reused by a user's jit of the same shapes. The
+    exception is the accuracy calibration, traced this way always (static
+    `host_checked=True`, so its check-free trace is never reused where checks are due).
     """
     errors = sys.modules.get("equinox._errors")
     names = ("EQX_ON_ERROR", "branched_error_if_impl_jit", "branched_error_if_impl")
