@@ -32,7 +32,6 @@ Needs only the core install.
 
 import argparse
 import os
-import sys
 import time
 
 import jax
@@ -40,15 +39,17 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 
-def _devices_from_argv():
-    # jax_num_cpu_devices must be set before JAX creates its CPU client, i.e. before
-    # anything below touches an array, so it is read here and not from argparse later.
-    if "--devices" in sys.argv:
-        return int(sys.argv[sys.argv.index("--devices") + 1])
-    return os.cpu_count() or 1
+def _device_options():
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--devices", type=int, default=None,
+                   help="CPU devices for JAX (jax_num_cpu_devices; default: os.cpu_count())")
+    return p
 
 
-jax.config.update("jax_num_cpu_devices", _devices_from_argv())
+# jax_num_cpu_devices must be set before JAX creates its CPU client, i.e. before the
+# module-level arrays below, so --devices is read here (main's parser inherits it).
+_devices = _device_options().parse_known_args()[0].devices
+jax.config.update("jax_num_cpu_devices", _devices or os.cpu_count() or 1)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -117,13 +118,11 @@ def case(name, n, chunk, repeats, baselines, **cov):
 
 
 def main():
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(parents=[_device_options()])
     p.add_argument("--quick", action="store_true", help="2,048 samples, 1 repeat")
     p.add_argument("--leader", action="store_true", help="also the leader-dispersion case")
     p.add_argument("--chunk", type=int, default=1024)
     p.add_argument("--repeats", type=int, default=None)
-    p.add_argument("--devices", type=int, default=None,
-                   help="CPU devices for JAX (jax_num_cpu_devices; default: os.cpu_count())")
     args = p.parse_args()
     n = 2048 if args.quick else 20_000
     repeats = args.repeats or (1 if args.quick else 3)

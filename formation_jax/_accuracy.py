@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._validate import _number
+from ._validate import _number, in_graph_checks_off
 
 DEFAULT_ACCURACY = 1e-6  # km: 1 mm
 # km: atol = ATOL_PER_RTOL * rtol, today's default ratio (1e-12 / 1e-11): a follower
@@ -183,7 +183,7 @@ def calibration_times(ts):
 
 @eqx.filter_jit
 def _calibrate(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, disturbance,
-               accuracy, host_checked):
+               accuracy):
     sep_max = jnp.max(jnp.linalg.norm(rel_cal[:, :3], axis=-1))
     rtols = probe_rtols(leader0, sep_max, ts[0], ts[-1], accuracy, body)
 
@@ -192,7 +192,7 @@ def _calibrate(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, distur
         _, _, rel, _, result, _ = solve(
             leader0, rel_cal, ts, body, rtol, ATOL_PER_RTOL * rtol, solver, max_steps,
             diffrax.RecursiveCheckpointAdjoint(), False, diffrax.NoProgressMeter(), dt0,
-            True, disturbance, host_checked,
+            True, disturbance, True,  # host_checked: traced without checks (see below)
         )
         return rel[..., :3], result == diffrax.RESULTS.successful
 
@@ -207,11 +207,19 @@ def _calibrate(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, distur
 
 
 def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, disturbance,
-                      accuracy, host_checked=False) -> Tolerances:
+                      accuracy) -> Tolerances:
     """Tolerances for `propagate(..., accuracy=)`: `rel` (N, 6) with N >= 1, `solve`
     the nonlinear formation solve (`_propagate._solve_nonlinear`, passed in so that this
     module does not import propagate's). Not differentiated: the inputs are cut from
-    the graph, so gradients of a propagation see fixed tolerances."""
+    the graph, so gradients of a propagation see fixed tolerances.
+
+    The calibration is traced without equinox's in-graph checks, whatever its inputs:
+    they are the caller's, checked by it or by its main solve, and a failed calibration
+    solve only falls back to the tightest probe. It is then one compiled program for
+    eager calls and for those under an eager `jax.grad` or `jax.jvp`, whose cut inputs
+    reach it as concrete values (the README's quick start compiled it a second time for
+    its `jax.grad`, ~2 s). Under `jax.jacfwd` (a vmap) it is still compiled again: JAX
+    keys its cache on the vmap's axis too."""
     stop = functools.partial(jax.tree.map, lambda x: jax.lax.stop_gradient(x)
                              if isinstance(x, jax.core.Tracer) else x)
     leader0, rel, ts, body = stop((leader0, rel, ts, body))
@@ -228,5 +236,6 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
         # 9.7 ms with the fused step, same process, 2026-12-18).
         solver = diffrax.Dopri8()
     disturbance = stop(_subset_disturbance(disturbance, idx))
-    return _calibrate(solve, leader0, rel_cal, ts_cal, body, solver, max_steps,
-                      dt0, disturbance, jnp.asarray(accuracy, rel.dtype), host_checked)
+    with in_graph_checks_off(True):
+        return _calibrate(solve, leader0, rel_cal, ts_cal, body, solver, max_steps,
+                          dt0, disturbance, jnp.asarray(accuracy, rel.dtype))

@@ -26,7 +26,7 @@ from ._distributed import global_mesh
 from ._disturbance import check_disturbance
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
-from ._propagate import _in_graph_checks_off, _solve_nonlinear, check_relative, propagate
+from ._propagate import _solve_nonlinear, check_relative, propagate
 from ._solver import DEFAULT_ATOL, DEFAULT_RTOL, UNSET, SolverOptions, solver_options
 from ._validate import check_times, floor_tolerances, is_low_precision
 
@@ -204,11 +204,10 @@ def _nominal_tolerances(leader0, rel0, ts, body, options, accuracy):
     if is_low_precision(leader0.dtype):
         return floor_tolerances(leader0.dtype, DEFAULT_RTOL, DEFAULT_ATOL)
     solver = options["solver"]
-    with _in_graph_checks_off(True):
-        chosen = choose_tolerances(
-            _solve_nonlinear, leader0, rel0, ts, body, solver, options["max_steps"],
-            options["dt0"], options.get("disturbance"), accuracy, True,
-        )
+    chosen = choose_tolerances(
+        _solve_nonlinear, leader0, rel0, ts, body, solver, options["max_steps"],
+        options["dt0"], options.get("disturbance"), accuracy,
+    )
     return float(chosen.rtol), float(chosen.atol)
 
 

@@ -3,7 +3,6 @@
 import contextlib
 import dataclasses
 import functools
-import sys
 import warnings
 from typing import Literal
 
@@ -60,6 +59,7 @@ from ._validate import (
     check_times,
     floor_tolerances,
     host_values,
+    in_graph_checks_off,
     is_low_precision,
     require,
     require_finite,
@@ -562,30 +562,20 @@ def propagate(
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             shards = _shard_devices(devices, rel.shape[0], host_checked)
             if accuracy is not None:
-                # The calibration is traced without in-graph checks whatever its inputs:
-                # they are the user's, checked here or by the main solve, and a failed
-                # calibration solve only falls back to the tightest probe. It is then one
-                # program for eager calls and those under an eager jax.grad or jax.jvp:
-                # its inputs are cut from the graph, so they reach it as concrete values,
-                # and the program the eager call compiled serves (the quick start's
-                # jax.grad compiled it again, ~2 s). Under jax.jacfwd (a vmap) it is
-                # still compiled again: JAX's cache is keyed on the vmap's axis too.
-                with _in_graph_checks_off(True):
-                    chosen = choose_tolerances(
-                        _solve_nonlinear, leader0, rel, ts, body, solver, max_steps, dt0,
-                        disturbance, accuracy, True,
+                chosen = choose_tolerances(
+                    _solve_nonlinear, leader0, rel, ts, body, solver, max_steps, dt0,
+                    disturbance, accuracy,
+                )
+                rtol, atol = chosen.rtol, chosen.atol
+                if host_checked and float(rtol) <= RTOL_MIN * (1 + 1e-6):
+                    warnings.warn(
+                        f"propagate: accuracy={accuracy:g} km needs rtol below "
+                        f"{RTOL_MIN:g}, where float64 round-off takes over; using rtol "
+                        f"{RTOL_MIN:g}, which may not reach the target "
+                        f"(predicted {float(chosen.predicted_error):.3g} km).",
+                        stacklevel=2,
                     )
-            with _in_graph_checks_off(host_checked):
-                if accuracy is not None:
-                    rtol, atol = chosen.rtol, chosen.atol
-                    if host_checked and float(rtol) <= RTOL_MIN * (1 + 1e-6):
-                        warnings.warn(
-                            f"propagate: accuracy={accuracy:g} km needs rtol below "
-                            f"{RTOL_MIN:g}, where float64 round-off takes over; using rtol "
-                            f"{RTOL_MIN:g}, which may not reach the target "
-                            f"(predicted {float(chosen.predicted_error):.3g} km).",
-                            stacklevel=2,
-                        )
+            with in_graph_checks_off(host_checked):
                 if adjoint == "reverse":
                     adjoint_ = _adjoint(adjoint, reverse_checkpoints(ts, leader0, rtol, body))
                 # Arrays, not Python floats (static in filter_jit): one compiled solve
@@ -654,41 +644,6 @@ def _all_concrete(*trees) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in leaves) and not any(
         isinstance(m, diffrax.TqdmProgressMeter) for m in trees
     )
-
-
-@contextlib.contextmanager
-def _in_graph_checks_off(active: bool):
-    """Trace the solve without equinox's in-graph runtime checks (host callbacks).
-
-    JAX does not write programs with host callbacks to its persistent compilation cache,
-    and diffrax puts such checks (of `saveat.ts`, `dt0`, ...) in every solve. When every
-    input is concrete, `propagate` has already checked them all on the host and reads
-    the solver's `result` there, so the in-graph copies are traced in equinox's "nan"
-    mode, which has no callback: the compiled solve is then cached across processes
-    (`fj.enable_compilation_cache`). This sets equinox's module-level default for the
-    duration of the trace only; where those private names are absent (another equinox
-    version) nothing changes and the solve is merely not cacheable. Only the entry
-    point's own eager call is traced this way: kernels that call `propagate` with
-    traced inputs (the design loop, `stm`, `monte_carlo`) keep the checks, since a
-    nested trace made here would be reused by a user's jit of the same shapes. The
-    exception is the accuracy calibration, traced this way always (static
-    `host_checked=True`, so its check-free trace is never reused where checks are due).
-    """
-    errors = sys.modules.get("equinox._errors")
-    names = ("EQX_ON_ERROR", "branched_error_if_impl_jit", "branched_error_if_impl")
-    if not active or not all(hasattr(errors, n) for n in names) or errors.EQX_ON_ERROR != "raise":
-        yield
-        return
-    jitted = errors.branched_error_if_impl_jit
-    # equinox caches its jitted check per message and shapes: a check traced here in
-    # "nan" mode would be reused later, in the default mode, by a user's jit (e.g. a
-    # traced leader0 with a perigee inside the Earth would then give NaN instead of an
-    # error). The un-jitted implementation is traced inline and cached nowhere.
-    errors.EQX_ON_ERROR, errors.branched_error_if_impl_jit = "nan", errors.branched_error_if_impl
-    try:
-        yield
-    finally:
-        errors.EQX_ON_ERROR, errors.branched_error_if_impl_jit = "raise", jitted
 
 
 def _check_separation_for_zero_atol(rel):

@@ -6,6 +6,8 @@ raises at run time with the same description but without the numbers, since thos
 not known at trace time.
 """
 
+import contextlib
+import sys
 import warnings
 
 import equinox as eqx
@@ -221,3 +223,42 @@ def check_covariance(cov, name: str):
     w = jnp.linalg.eigvalsh(0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
     tol = 1e-10 * jnp.max(jnp.abs(w), axis=-1, keepdims=True)
     return eqx.error_if(cov, jnp.any(w < -tol), f"{name} must be positive semi-definite")
+
+
+# ------------------------------------------------------------ in-graph checks
+
+
+@contextlib.contextmanager
+def in_graph_checks_off(active: bool):
+    """Trace the solve without equinox's in-graph runtime checks (host callbacks).
+
+    JAX does not write programs with host callbacks to its persistent compilation cache,
+    and diffrax puts such checks (of `saveat.ts`, `dt0`, ...) in every solve. When every
+    input is concrete, `propagate` has already checked them all on the host and reads
+    the solver's `result` there, so the in-graph copies are traced in equinox's "nan"
+    mode, which has no callback: the compiled solve is then cached across processes
+    (`fj.enable_compilation_cache`). This sets equinox's module-level default for the
+    duration of the trace only; where those private names are absent (another equinox
+    version) nothing changes and the solve is merely not cacheable. Only the entry
+    point's own eager call is traced this way: kernels that call `propagate` with
+    traced inputs (the design loop, `stm`, `monte_carlo`) keep the checks, since a
+    nested trace made here would be reused by a user's jit of the same shapes. The
+    exception is the accuracy calibration (`choose_tolerances`), traced this way always:
+    its solves are its own, with the static `host_checked=True`, so that check-free
+    trace is never reused where checks are due.
+    """
+    errors = sys.modules.get("equinox._errors")
+    names = ("EQX_ON_ERROR", "branched_error_if_impl_jit", "branched_error_if_impl")
+    if not active or not all(hasattr(errors, n) for n in names) or errors.EQX_ON_ERROR != "raise":
+        yield
+        return
+    jitted = errors.branched_error_if_impl_jit
+    # equinox caches its jitted check per message and shapes: a check traced here in
+    # "nan" mode would be reused later, in the default mode, by a user's jit (e.g. a
+    # traced leader0 with a perigee inside the Earth would then give NaN instead of an
+    # error). The un-jitted implementation is traced inline and cached nowhere.
+    errors.EQX_ON_ERROR, errors.branched_error_if_impl_jit = "nan", errors.branched_error_if_impl
+    try:
+        yield
+    finally:
+        errors.EQX_ON_ERROR, errors.branched_error_if_impl_jit = "raise", jitted
