@@ -8,6 +8,7 @@ statistics, so memory is bounded by the chunk, not by the number of samples: not
 of size (n_samples, T) is ever stored.
 """
 
+import concurrent.futures
 from collections.abc import Callable
 
 import diffrax
@@ -26,9 +27,15 @@ from ._distributed import global_mesh
 from ._disturbance import check_disturbance
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
-from ._propagate import _solve_nonlinear, check_relative, propagate
+from ._propagate import _check_separation_for_zero_atol, _solve_nonlinear, check_relative
 from ._solver import DEFAULT_ATOL, DEFAULT_RTOL, UNSET, SolverOptions, solver_options
-from ._validate import check_times, floor_tolerances, is_low_precision
+from ._validate import (
+    check_times,
+    floor_tolerances,
+    in_graph_checks_off,
+    is_low_precision,
+    warn_if_low_precision,
+)
 
 # Failure codes are bit flags: one sample may fail for several reasons.
 FAIL_INPUT = 1
@@ -289,20 +296,38 @@ def _outcome(ok_in, solved, r_l, leader_finite, rel6, body):
     return code.astype(jnp.int32), sep, jnp.min(sep, axis=0).T, min_follower
 
 
-def _one_sample(index, key, sampler, leader0, rel0, ts, body, options):
+def _solve(leader0, rel, ts, body, tol, options):
+    """`propagate(leader0, rel, ts, adjoint="forward", throw=False)` inside a chunk, at
+    the tolerances `tol = (rtol, atol)`, arrays: the chunk is then one compiled program
+    whatever the tolerances, and can be compiled while the calibration chooses them.
+    propagate's input checks are not repeated: `_draw` has made them on each sample
+    (`_valid_initial`) and `monte_carlo` on everything else, on the host. Returns
+    relative states `(T, N, 6)`, leader states `(T, 6)` and whether the solve
+    succeeded."""
+    disturbance = options["disturbance"]
+    if disturbance is not None:
+        disturbance = check_disturbance(disturbance, rel.shape[0], None)
+    _, leader, relative, _, result, _ = _solve_nonlinear(
+        leader0, rel, ts, body, tol[0], tol[1], options["solver"], options["max_steps"],
+        diffrax.ForwardMode(), False, diffrax.NoProgressMeter(), options["dt0"],
+        options["step_to_outputs"], disturbance, True,
+    )
+    return relative, leader, result == diffrax.RESULTS.successful
+
+
+def _one_sample(index, key, sampler, leader0, rel0, ts, body, tol, options):
     """One sample with its own leader and its own solve (leader dispersions): relative
     states `(T, N, 6)`, leader states `(T, 6)`, whether the solve succeeded, whether the
     drawn initial state was valid."""
     leader_s, rel_s, ok_in = _draw(index, key, sampler, leader0, rel0, body)
-    traj = propagate(leader_s, rel_s, ts, body=body, adjoint="forward", throw=False, **options)
-    return traj.relative, traj.leader, traj.succeeded, ok_in
+    return (*_solve(leader_s, rel_s, ts, body, tol, options), ok_in)
 
 
-def _vmapped_solve(index, key, sampler, leader0, rel0, ts, body, options):
+def _vmapped_solve(index, key, sampler, leader0, rel0, ts, body, tol, options):
     """Samples `index` `(C,)`, each with its own leader and solve, as `_shared_solve`'s
     outputs (`solved` always true: failures are per sample, in `code`)."""
-    rel, leader, solved, ok_in = jax.vmap(_one_sample, in_axes=(0,) + (None,) * 7)(
-        index, key, sampler, leader0, rel0, ts, body, options
+    rel, leader, solved, ok_in = jax.vmap(_one_sample, in_axes=(0,) + (None,) * 8)(
+        index, key, sampler, leader0, rel0, ts, body, tol, options
     )
     rel6 = jnp.moveaxis(rel, (0, 3), (3, 0))  # (C, T, N, 6) -> (6, T, N, C)
     r_l = jnp.moveaxis(leader[..., 0], 0, 1)[:, None, :]
@@ -324,7 +349,7 @@ def _repeat_followers(disturbance, copies):
     return eqx.tree_at(lambda d: d.followers, disturbance, followers)
 
 
-def _shared_solve(index, key, sampler, leader0, rel0, ts, body, options):
+def _shared_solve(index, key, sampler, leader0, rel0, ts, body, tol, options):
     """Samples `index` `(C,)` that share the leader `leader0`, as ONE formation of N * C
     followers: one leader, one step sequence, one while loop. Returns `rel6`
     `(6, T, N, C)`, then `_outcome`'s outputs, then whether the solve succeeded (a
@@ -333,18 +358,16 @@ def _shared_solve(index, key, sampler, leader0, rel0, ts, body, options):
         index, key, sampler, leader0, rel0, body
     )
     c, n = rel_s.shape[:2]
-    options = dict(options)
-    if options.get("disturbance") is not None:
-        options["disturbance"] = _repeat_followers(options["disturbance"], c)
+    options = dict(options, disturbance=_repeat_followers(options["disturbance"], c))
     # Follower-major, so that the solution reshapes to the sample-minor layout.
     rel_s = jnp.swapaxes(rel_s, 0, 1).reshape(n * c, 6)
-    traj = propagate(leader0, rel_s, ts, body=body, adjoint="forward", throw=False, **options)
-    rel6 = jnp.moveaxis(traj.relative.reshape(ts.shape[0], n, c, 6), -1, 0)
-    r_l = traj.leader[:, 0, None, None]
-    leader_finite = jnp.all(jnp.isfinite(traj.leader))
-    code, sep, min_leader, min_follower = _outcome(ok_in, traj.succeeded, r_l, leader_finite,
+    relative, leader, solved = _solve(leader0, rel_s, ts, body, tol, options)
+    rel6 = jnp.moveaxis(relative.reshape(ts.shape[0], n, c, 6), -1, 0)
+    r_l = leader[:, 0, None, None]
+    leader_finite = jnp.all(jnp.isfinite(leader))
+    code, sep, min_leader, min_follower = _outcome(ok_in, solved, r_l, leader_finite,
                                                    rel6, body)
-    return rel6, sep, code, min_leader, min_follower, traj.succeeded
+    return rel6, sep, code, min_leader, min_follower, solved
 
 
 # ------------------------------------------------------------------ running statistics
@@ -417,8 +440,8 @@ def _merge(state: _Running, rel6, sep, ok):
 
 
 @eqx.filter_jit
-def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options, chunk_size,
-               mesh, shared):
+def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, tol, options,
+               chunk_size, mesh, shared):
     """Per-sample outputs of one chunk, the sample axis sharded over `mesh`: `rel6`
     `(6, T, N, C)`, `sep` `(T, N, C)`, `ok` `(C,)`, the replicated `(code, min_leader,
     min_follower)`, and whether every solve succeeded. With `shared` (every sample has
@@ -427,7 +450,8 @@ def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options,
     axis = mesh.axis_names[0]
     if shared:
         def local(idx):
-            *out, solved = _shared_solve(idx, key, sampler, leader0, rel0, ts, body, options)
+            *out, solved = _shared_solve(idx, key, sampler, leader0, rel0, ts, body, tol,
+                                         options)
             return (*out, solved[None])
 
         if mesh.devices.size > 1:
@@ -450,7 +474,7 @@ def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options,
             index = jax.lax.with_sharding_constraint(index, NamedSharding(mesh, P(axis)))
         # Failures are per sample here, and flagged in `code`.
         rel6, sep, code, min_leader, min_follower, solved = _vmapped_solve(
-            index, key, sampler, leader0, rel0, ts, body, options)
+            index, key, sampler, leader0, rel0, ts, body, tol, options)
     in_run = index < n_samples
     code = jnp.where(in_run, code, 0)
     ok = in_run & (code == 0)
@@ -458,6 +482,35 @@ def _run_chunk(start, n_samples, key, sampler, leader0, rel0, ts, body, options,
     if mesh.devices.size > 1:
         small = jax.lax.with_sharding_constraint(small, NamedSharding(mesh, P()))
     return rel6, sep, ok, small
+
+
+def _chunk(*args):
+    """`_run_chunk(*args)`, traced without equinox's in-graph checks: every input was
+    checked on the host or, for the draws, by `_valid_initial`, and inside a chunk a
+    check that fired would abort the whole campaign where a failed sample should only
+    be flagged. Without their host callbacks the chunk's program also goes into JAX's
+    persistent compilation cache. (`_run_chunk` is private, so this check-free trace
+    is never reused by a user's own jit.)"""
+    with in_graph_checks_off(True):
+        return _run_chunk(*args)
+
+
+def _calibrate_while_compiling(first_chunk_args, calibrate):
+    """`calibrate()`, while XLA compiles the first chunk in another thread.
+
+    The chunk takes its tolerances as arrays, so it is traced here with placeholder
+    values, before the calibration (both traces set equinox's module-level check mode,
+    so they stay on this thread), and compiled beside the calibration's own compile and
+    run; the executable lands in the jit cache that `_chunk`'s later calls read.
+    Measured on 2 cores (benchmarks/README.md): the first chunk's compile, which
+    follows the calibration otherwise, is then mostly hidden behind it."""
+    with in_graph_checks_off(True):
+        lowered = _run_chunk.lower(*first_chunk_args)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        compiling = pool.submit(lowered.compile)
+        chosen = calibrate()
+        compiling.result()
+    return chosen
 
 
 def _leader_is_nominal(sampler, key, leader0) -> bool:
@@ -708,21 +761,20 @@ def monte_carlo(
         _check_sampler(sampler, key, rel0.shape)
 
     dtype = jnp.result_type(leader0, rel0, ts, float)
+    warn_if_low_precision(leader0, "leader0")
+    warn_if_low_precision(rel0, "rel0")
     leader0, rel0, ts = (x.astype(dtype) for x in (leader0, rel0, ts))
     body = jax.tree.map(lambda x: jnp.asarray(x, dtype), body)
-    # The samples are vmapped: no per-sample progress meter.
-    solver_opts = options.replace(progress_meter=None, accuracy=None)
-    options = dict(solver=solver_opts.solver, max_steps=solver_opts.max_steps,
-                   dt0=solver_opts.dt0)
+    # The samples are vmapped and solved in forward mode, without a progress meter.
+    options = dict(solver=options.solver, max_steps=options.max_steps, dt0=options.dt0,
+                   step_to_outputs=bool(options.step_to_outputs), disturbance=None)
     if disturbance is not None:
         span = (float(ts[0]), float(ts[-1]))
         options["disturbance"] = check_disturbance(disturbance, rel0.shape[0], span)
-    if accuracy is not None:
-        rtol, atol = _nominal_tolerances(leader0, rel0, ts, body, options, accuracy)
-    disturbance_ = options.pop("disturbance", None)
-    options = dict(options=solver_opts.replace(rtol=float(rtol), atol=float(atol)))
-    if disturbance_ is not None:
-        options["disturbance"] = disturbance_
+    if accuracy is None:
+        rtol, atol = floor_tolerances(dtype, rtol, atol)
+        if atol == 0.0:
+            _check_separation_for_zero_atol(rel0)
     mesh = global_mesh("samples", devices)
     n_dev = mesh.devices.size
     n_samples = int(n_samples)
@@ -732,6 +784,19 @@ def monte_carlo(
     chunk = -(-chunk // n_dev) * n_dev
     n_chunks = -(-n_samples // chunk)
     T, N = ts.shape[0], rel0.shape[0]
+    n_total = jnp.asarray(n_samples)
+    shared = _leader_is_nominal(sampler, key, leader0)
+
+    def chunk_args(start, rtol, atol):
+        tol = (jnp.asarray(rtol, dtype), jnp.asarray(atol, dtype))
+        return (jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body, tol,
+                options, chunk, mesh, shared)
+
+    if accuracy is not None:
+        rtol, atol = _calibrate_while_compiling(
+            chunk_args(0, DEFAULT_RTOL, DEFAULT_ATOL),
+            lambda: _nominal_tolerances(leader0, rel0, ts, body, options, accuracy),
+        )
 
     replicated = NamedSharding(mesh, P())
     state = jax.device_put(_init_running(T, N, int(histogram_bins), dtype), replicated)
@@ -743,16 +808,13 @@ def monte_carlo(
         from tqdm.auto import tqdm
 
         starts = tqdm(starts, total=n_chunks, desc="Monte Carlo", unit="chunk")
-    n_total = jnp.asarray(n_samples)
-    shared = _leader_is_nominal(sampler, key, leader0)
     for start in starts:
-        args = (jnp.asarray(start), n_total, key, sampler, leader0, rel0, ts, body, options,
-                chunk, mesh)
-        rel6, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, shared)
+        args = chunk_args(start, rtol, atol)
+        rel6, sep, ok, (c, ml, mf, solved) = _chunk(*args)
         if shared and not bool(solved):
             # The chunk's one solve failed (e.g. max_steps, for a sample that falls
             # towards the centre): solved again sample by sample, only the culprits fail.
-            rel6, sep, ok, (c, ml, mf, solved) = _run_chunk(*args, False)
+            rel6, sep, ok, (c, ml, mf, solved) = _chunk(*args[:-1], False)
         state = _merge_jit(state, rel6, sep, ok)
         stop = min(start + chunk, n_samples)
         codes[start:stop] = np.asarray(c)[: stop - start]
