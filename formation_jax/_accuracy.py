@@ -16,6 +16,7 @@ and the tolerances enter as arrays (the solve is an `eqx.filter_jit`, where a Py
 float would be a static argument and each new value a new compilation).
 """
 
+import concurrent.futures
 import functools
 import math
 
@@ -239,3 +240,23 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
     with in_graph_checks_off(True):
         return _calibrate(solve, leader0, rel_cal, ts_cal, body, solver, max_steps,
                           dt0, disturbance, jnp.asarray(accuracy, rel.dtype))
+
+
+def compile_while_calibrating(jitted, args, calibrate, checks_off: bool):
+    """`calibrate()`, while XLA compiles `jitted(*args)` in another thread.
+
+    `jitted` (an `eqx.filter_jit` function) takes the tolerances the calibration will
+    choose as arrays, so `args` may hold placeholders of the same dtype. It is traced
+    and lowered here, before the calibration (both traces may set equinox's
+    module-level check mode, so they stay on this thread; `checks_off`: traced as by
+    `in_graph_checks_off(True)`), then compiled beside the calibration's own compile
+    and run. The executable lands in the jit cache that the later call `jitted(*args')`
+    reads, so that call compiles nothing. Measured on 2 cores (benchmarks/README.md):
+    most of the calibration's compile is hidden behind the main program's."""
+    with in_graph_checks_off(checks_off):
+        lowered = jitted.lower(*args)
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        compiling = pool.submit(lowered.compile)
+        chosen = calibrate()
+        compiling.result()
+    return chosen

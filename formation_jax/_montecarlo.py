@@ -8,7 +8,6 @@ statistics, so memory is bounded by the chunk, not by the number of samples: not
 of size (n_samples, T) is ever stored.
 """
 
-import concurrent.futures
 from collections.abc import Callable
 
 import diffrax
@@ -21,7 +20,12 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
-from ._accuracy import check_accuracy, choose_tolerances, resolve_tolerances
+from ._accuracy import (
+    check_accuracy,
+    choose_tolerances,
+    compile_while_calibrating,
+    resolve_tolerances,
+)
 from ._body import EARTH, Body, check_body
 from ._distributed import global_mesh
 from ._disturbance import check_disturbance
@@ -495,24 +499,6 @@ def _chunk(*args):
         return _run_chunk(*args)
 
 
-def _calibrate_while_compiling(first_chunk_args, calibrate):
-    """`calibrate()`, while XLA compiles the first chunk in another thread.
-
-    The chunk takes its tolerances as arrays, so it is traced here with placeholder
-    values, before the calibration (both traces set equinox's module-level check mode,
-    so they stay on this thread), and compiled beside the calibration's own compile and
-    run; the executable lands in the jit cache that `_chunk`'s later calls read.
-    Measured on 2 cores (benchmarks/README.md): the first chunk's compile, which
-    follows the calibration otherwise, is then mostly hidden behind it."""
-    with in_graph_checks_off(True):
-        lowered = _run_chunk.lower(*first_chunk_args)
-    with concurrent.futures.ThreadPoolExecutor(1) as pool:
-        compiling = pool.submit(lowered.compile)
-        chosen = calibrate()
-        compiling.result()
-    return chosen
-
-
 def _leader_is_nominal(sampler, key, leader0) -> bool:
     """Whether every sample's leader is `leader0`: then a chunk is one formation solve.
 
@@ -793,9 +779,11 @@ def monte_carlo(
                 options, chunk, mesh, shared)
 
     if accuracy is not None:
-        rtol, atol = _calibrate_while_compiling(
-            chunk_args(0, DEFAULT_RTOL, DEFAULT_ATOL),
+        # The first chunk compiles while the calibration chooses its tolerances.
+        rtol, atol = compile_while_calibrating(
+            _run_chunk, chunk_args(0, DEFAULT_RTOL, DEFAULT_ATOL),
             lambda: _nominal_tolerances(leader0, rel0, ts, body, options, accuracy),
+            checks_off=True,
         )
 
     replicated = NamedSharding(mesh, P())

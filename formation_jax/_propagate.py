@@ -14,7 +14,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import _solver
-from ._accuracy import RTOL_MIN, choose_tolerances, resolve_tolerances
+from ._accuracy import RTOL_MIN, choose_tolerances, compile_while_calibrating, resolve_tolerances
 from ._body import EARTH, Body, check_body
 from ._distributed import gather, global_mesh, shard_host_array
 from ._disturbance import check_disturbance
@@ -561,30 +561,22 @@ def propagate(
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             shards = _shard_devices(devices, rel.shape[0], host_checked)
-            if accuracy is not None:
-                chosen = choose_tolerances(
-                    _solve_nonlinear, leader0, rel, ts, body, solver, max_steps, dt0,
-                    disturbance, accuracy,
-                )
-                rtol, atol = chosen.rtol, chosen.atol
-                if host_checked and float(rtol) <= RTOL_MIN * (1 + 1e-6):
-                    warnings.warn(
-                        f"propagate: accuracy={accuracy:g} km needs rtol below "
-                        f"{RTOL_MIN:g}, where float64 round-off takes over; using rtol "
-                        f"{RTOL_MIN:g}, which may not reach the target "
-                        f"(predicted {float(chosen.predicted_error):.3g} km).",
-                        stacklevel=2,
-                    )
-            with in_graph_checks_off(host_checked):
-                if adjoint == "reverse":
-                    adjoint_ = _adjoint(adjoint, reverse_checkpoints(ts, leader0, rtol, body))
+            other_processes = shards is not None and any(
+                d.process_index != jax.process_index() for d in shards
+            )
+
+            def main_solve(rtol, atol):
+                """The main solve and its arguments (rtol, atol: floats or arrays)."""
+                adjoint = adjoint_
+                if options.adjoint == "reverse" and not host_checked:
+                    # Concrete inputs are not differentiated, so the count matters
+                    # only under a gradient; fixed otherwise, the eager solve is one
+                    # program whatever rtol (and can be compiled before it is known).
+                    adjoint = _adjoint("reverse", reverse_checkpoints(ts, leader0, rtol, body))
                 # Arrays, not Python floats (static in filter_jit): one compiled solve
                 # serves every tolerance.
                 rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
                 arrays = (leader0, rel, ts, body, rtol, atol, disturbance)
-                other_processes = shards is not None and any(
-                    d.process_index != jax.process_index() for d in shards
-                )
                 if other_processes:
                     # jax.distributed: every process holds the same inputs; as arrays
                     # replicated over all processes' devices, each device then solves
@@ -595,11 +587,35 @@ def propagate(
                         if eqx.is_array(x) else x, arrays,
                     )
                 leader0_, rel_, ts_, body_, rtol_, atol_, disturbance_ = arrays
-                out = _solve_nonlinear(
-                    leader0_, rel_, ts_, body_, rtol_, atol_, solver, max_steps, adjoint_,
-                    throw and not host_checked, meter, dt0, bool(step_to_outputs),
-                    disturbance_, host_checked, shards, _solver.CHUNK,
-                )
+                return (leader0_, rel_, ts_, body_, rtol_, atol_, solver, max_steps, adjoint,
+                        throw and not host_checked, meter, dt0, bool(step_to_outputs),
+                        disturbance_, host_checked, shards, _solver.CHUNK)
+
+            if accuracy is not None:
+                def calibrate():
+                    return choose_tolerances(
+                        _solve_nonlinear, leader0, rel, ts, body, solver, max_steps, dt0,
+                        disturbance, accuracy,
+                    )
+
+                if host_checked and not other_processes:
+                    chosen = compile_while_calibrating(
+                        _solve_nonlinear, main_solve(DEFAULT_RTOL, DEFAULT_ATOL), calibrate,
+                        checks_off=True,
+                    )
+                else:
+                    chosen = calibrate()
+                rtol, atol = chosen.rtol, chosen.atol
+                if host_checked and float(rtol) <= RTOL_MIN * (1 + 1e-6):
+                    warnings.warn(
+                        f"propagate: accuracy={accuracy:g} km needs rtol below "
+                        f"{RTOL_MIN:g}, where float64 round-off takes over; using rtol "
+                        f"{RTOL_MIN:g}, which may not reach the target "
+                        f"(predicted {float(chosen.predicted_error):.3g} km).",
+                        stacklevel=2,
+                    )
+            with in_graph_checks_off(host_checked):
+                out = _solve_nonlinear(*main_solve(rtol, atol))
                 if other_processes:
                     # The whole result on every process.
                     out = jax.tree.map(lambda x: jnp.asarray(gather(x)) if eqx.is_array(x)

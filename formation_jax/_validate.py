@@ -241,11 +241,11 @@ def in_graph_checks_off(active: bool):
     duration of the trace only; where those private names are absent (another equinox
     version) nothing changes and the solve is merely not cacheable. Only the entry
     point's own eager call is traced this way: kernels that call `propagate` with
-    traced inputs (the design loop, `stm`, `monte_carlo`) keep the checks, since a
-    nested trace made here would be reused by a user's jit of the same shapes. The
-    exception is the accuracy calibration (`choose_tolerances`), traced this way always:
-    its solves are its own, with the static `host_checked=True`, so that check-free
-    trace is never reused where checks are due.
+    traced inputs (the design loop, `stm`) keep the checks, since a nested trace made
+    here would be reused by a user's jit of the same shapes. The exceptions are the
+    accuracy calibration (`choose_tolerances`) and Monte Carlo's chunks, traced this way
+    always: their solves are their own, with the static `host_checked=True`, so that
+    check-free trace is never reused where checks are due.
     """
     errors = sys.modules.get("equinox._errors")
     names = ("EQX_ON_ERROR", "branched_error_if_impl_jit", "branched_error_if_impl")
