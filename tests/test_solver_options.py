@@ -182,6 +182,16 @@ def test_entry_point_passes_options_and_keyword_overrides(name, monkeypatch):
             raise _Stop
 
         monkeypatch.setattr(_sensitivity_module(), "_stm", fake)
+    elif name == "monte_carlo":
+        # A chunk takes the tolerances as arrays and the other options in a dict.
+        def fake(*args):
+            (rtol, atol), opts = args[8], args[9]
+            seen.append(_solver.SolverOptions(
+                rtol=float(rtol), atol=float(atol), max_steps=opts["max_steps"],
+                dt0=opts["dt0"], solver=opts["solver"]))
+            raise _Stop
+
+        monkeypatch.setattr(importlib.import_module("formation_jax._montecarlo"), "_chunk", fake)
     else:
         monkeypatch.setattr(importlib.import_module(f"formation_jax.{module}"), "propagate",
                             _recorder(seen))
