@@ -252,11 +252,37 @@ def compile_while_calibrating(jitted, args, calibrate, checks_off: bool):
     `in_graph_checks_off(True)`), then compiled beside the calibration's own compile
     and run. The executable lands in the jit cache that the later call `jitted(*args')`
     reads, so that call compiles nothing. Measured on 2 cores (benchmarks/README.md):
-    most of the calibration's compile is hidden behind the main program's."""
+    most of the calibration's compile is hidden behind the main program's.
+
+    Only the first call with a signature (shapes, dtypes, static arguments) does this:
+    the lowering and the thread cost ~0.7 ms a call (N = 2,000), which warm calls must
+    not pay."""
+    key = _signature(jitted, args)
+    if key is None or key in _COMPILED:
+        return calibrate()
     with in_graph_checks_off(checks_off):
         lowered = jitted.lower(*args)
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         compiling = pool.submit(lowered.compile)
         chosen = calibrate()
         compiling.result()
+    _COMPILED.add(key)
     return chosen
+
+
+# Signatures already compiled by compile_while_calibrating.
+_COMPILED = set()
+
+
+def _signature(jitted, args):
+    """What jit's cache distinguishes, roughly: the tree, the arrays' shapes and dtypes,
+    the other leaves (static, hence hashable); None if a leaf is not hashable."""
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    key = (id(jitted), treedef, tuple(
+        (x.shape, x.dtype, getattr(x, "weak_type", False)) if eqx.is_array(x) else x
+        for x in leaves))
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key

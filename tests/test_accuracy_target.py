@@ -133,6 +133,32 @@ def test_new_targets_and_tolerances_do_not_recompile():
     assert _propagate._solve_nonlinear._cached._cache_size() == sizes[1] + 1
 
 
+def test_main_solve_compiled_beside_the_calibration_is_the_one_called():
+    """The main solve is compiled in a thread while the calibration runs; the call that
+    follows must use that executable, not compile its own."""
+    leader0, rel0, ts = _small_case(n_times=23)  # 23 outputs: a shape no other test uses
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        del duration
+        if (event.endswith("backend_compile_duration")
+                and "_solve_nonlinear" in str(kwargs.get("fun_name", ""))):
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        first = fj.propagate(leader0, rel0[:3], ts)
+        assert len(compiles) == 1
+        again = fj.propagate(leader0, rel0[:3], ts)
+        assert len(compiles) == 1
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    np.testing.assert_array_equal(np.asarray(first.relative), np.asarray(again.relative))
+    # The same solve at the chosen tolerances, passed back, reuses that program too.
+    fixed = fj.propagate(leader0, rel0[:3], ts, rtol=float(first.rtol), atol=float(first.atol))
+    np.testing.assert_array_equal(np.asarray(first.relative), np.asarray(fixed.relative))
+
+
 def test_explicit_tolerances_are_kept_and_reported():
     leader0, rel0, ts = _small_case()
     traj = fj.propagate(leader0, rel0, ts, rtol=1e-9, atol=1e-10)
