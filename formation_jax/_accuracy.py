@@ -270,6 +270,15 @@ def compile_while_calibrating(jitted, args, calibrate, checks_off: bool):
     return chosen
 
 
+@functools.cache
+def placeholder_tolerance(dtype):
+    """A tolerance array of `dtype` to compile with before the calibration has chosen
+    one (its value does not matter). Kept: each warm call builds the placeholder
+    arguments just to look up their signature, and making a new array from a float
+    takes ~80 us."""
+    return jnp.asarray(1e-9, dtype)
+
+
 # Signatures already compiled by compile_while_calibrating.
 _COMPILED = set()
 

@@ -14,7 +14,13 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import _solver
-from ._accuracy import RTOL_MIN, choose_tolerances, compile_while_calibrating, resolve_tolerances
+from ._accuracy import (
+    RTOL_MIN,
+    choose_tolerances,
+    compile_while_calibrating,
+    placeholder_tolerance,
+    resolve_tolerances,
+)
 from ._body import EARTH, Body, check_body
 from ._distributed import gather, global_mesh, shard_host_array
 from ._disturbance import check_disturbance
@@ -567,12 +573,12 @@ def propagate(
 
             def main_solve(rtol, atol):
                 """The main solve and its arguments (rtol, atol: floats or arrays)."""
-                adjoint = adjoint_
-                if options.adjoint == "reverse" and not host_checked:
+                solve_adjoint = adjoint_
+                if adjoint == "reverse" and not host_checked:
                     # Concrete inputs are not differentiated, so the count matters
                     # only under a gradient; fixed otherwise, the eager solve is one
                     # program whatever rtol (and can be compiled before it is known).
-                    adjoint = _adjoint("reverse", reverse_checkpoints(ts, leader0, rtol, body))
+                    solve_adjoint = _adjoint(adjoint, reverse_checkpoints(ts, leader0, rtol, body))
                 # Arrays, not Python floats (static in filter_jit): one compiled solve
                 # serves every tolerance.
                 rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
@@ -587,9 +593,10 @@ def propagate(
                         if eqx.is_array(x) else x, arrays,
                     )
                 leader0_, rel_, ts_, body_, rtol_, atol_, disturbance_ = arrays
-                return (leader0_, rel_, ts_, body_, rtol_, atol_, solver, max_steps, adjoint,
-                        throw and not host_checked, meter, dt0, bool(step_to_outputs),
-                        disturbance_, host_checked, shards, _solver.CHUNK)
+                return (leader0_, rel_, ts_, body_, rtol_, atol_, solver, max_steps,
+                        solve_adjoint, throw and not host_checked, meter, dt0,
+                        bool(step_to_outputs), disturbance_, host_checked, shards,
+                        _solver.CHUNK)
 
             if accuracy is not None:
                 def calibrate():
@@ -599,9 +606,9 @@ def propagate(
                     )
 
                 if host_checked and not other_processes:
+                    tol = placeholder_tolerance(dtype)
                     chosen = compile_while_calibrating(
-                        _solve_nonlinear, main_solve(DEFAULT_RTOL, DEFAULT_ATOL), calibrate,
-                        checks_off=True,
+                        _solve_nonlinear, main_solve(tol, tol), calibrate, checks_off=True,
                     )
                 else:
                     chosen = calibrate()
