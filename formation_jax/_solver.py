@@ -500,7 +500,7 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     `diffrax.RecursiveCheckpointAdjoint` (`propagate` sets it there): the step's
     recomputation then runs the step itself, so every step the checkpointed loop
     recomputes has the forward's step sizes, and its backward pass is the step's
-    Runge-Kutta adjoint over a loop of stages. It makes the step reverse-mode only (no
+    Runge-Kutta adjoint, written out stage by stage. It makes the step reverse-mode only (no
     `jax.jvp`), so it is off by default.
     """
 
@@ -639,7 +639,18 @@ def _tableau():
     return a, c, np.asarray(tableau.b_error, float)
 
 
-def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out):
+# State size (floats) from which the step's backward pass is written out stage by stage
+# instead of looped over the stages: about 1,000 followers. Reverse mode of
+# bench_gradients.py's task, one core, one process per form: at 2,000 followers the
+# written-out form ran in 1122 ms against 1494 ms and took 2.78x the forward's memory
+# against 3.22x; at 300 followers, 281 against 267 ms, and at 2 followers 45 against
+# 44 ms. It costs ~20 s more to compile (61 s against 38 s at 2 followers), which is worth
+# paying only where the stage buffers no longer fit in cache (benchmarks/README.md,
+# 2026-12-24).
+UNROLLED_ADJOINT_STATE = 6 * 1024
+
+
+def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out, unrolled=None):
     """Cotangent of `inputs` for the cotangent `grad_out` of `_stages`' outputs (y1, error
     estimate, stage derivatives `ks`; None where not differentiated).
 
@@ -647,22 +658,44 @@ def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out):
     y_i = y0 + dt sum_j a_ij k_j and k_i = f(t0 + c_i dt, y_i), so, from the last stage
     to the first, the cotangent of k_i (its own, plus dt a_mi times that of every later
     stage's state y_m) goes through the field's vjp at y_i to y_i's, which is handed on
-    to y0, dt and the earlier k_j. The stages run in a loop, so the program holds one
-    field vjp, not one per stage. Linearizing the written-out step instead (14 fields,
-    each in its kernel-boundary `lax.cond`) made `jax.grad` of `propagate` take 2.7x
-    longer to trace and compile at 2,000 followers and 3.7x at one; its gradient ran
-    1.13x faster at 2,000 and 7x slower at one, with 1.7x the memory (see
-    benchmarks/README.md, 2026-12-22). The field is linearized at the y_i re-formed from
+    to y0, dt and the earlier k_j. The field is linearized at the y_i re-formed from
     `ks`; the steps themselves, and so the step sizes, are the forward's (see
     `_replayed_stages`).
+
+    Two forms of the same sums (`unrolled`; by default chosen from the state's size,
+    `UNROLLED_ADJOINT_STATE`):
+    - a `lax.fori_loop` over the stages, so the program holds one field vjp; each stage
+      reads and rewrites all 14 stacked stage buffers;
+    - the stages unrolled, as the forward's are: each combination reads only the
+      buffers whose tableau coefficient is nonzero, with the coefficients as constants,
+      and each vjp sits in a `lax.cond` whose branches are the same two functions at
+      every stage, so that JAX traces it once per step and XLA keeps it in kernels of
+      its own. Faster once the buffers outgrow the cache, slower to compile.
+    Linearizing the written-out step instead (14 fields, each in its kernel-boundary
+    `lax.cond`) made `jax.grad` of `propagate` take 2.7x longer to trace and compile at
+    2,000 followers than the loop (benchmarks/README.md, 2026-12-22).
     """
     terms, t0, t1, y0, args, solver_state = inputs
-    a_np, c_np, b_err_np = _tableau()
-    last = a_np.shape[0] - 1
-    dtype = jnp.result_type(*jax.tree.leaves(y0))
-    a, c, b_err = (jnp.asarray(x, dtype) for x in (a_np, c_np, b_err_np))
+    a, c, b_err = _tableau()
+    last = a.shape[0] - 1
     dt = t1 - t0
     diff, static = eqx.partition((terms, args), eqx.is_inexact_array)
+    add = functools.partial(jax.tree.map, jnp.add)
+    zeros_like = functools.partial(jax.tree.map, jnp.zeros_like)
+    if unrolled is None:
+        unrolled = sum(x.size for x in jax.tree.leaves(y0)) >= UNROLLED_ADJOINT_STATE
+
+    def given(g, like):
+        # None if nothing flows back through this output, else a full tree (zeros where
+        # only some of its leaves have cotangents).
+        if g is None:
+            return None
+        return jax.tree.map(lambda gl, x: jnp.zeros_like(x) if gl is None else gl, g, like,
+                            is_leaf=lambda x: x is None)
+
+    g_y1, g_err, g_ks = grad_out
+    g_y1, g_err = given(g_y1, y0), given(g_err, y0)
+    g_ks = [given(None if g_ks is None else g_ks[i], solver_state) for i in range(last + 1)]
 
     def field(t, y, diff):
         terms, args = eqx.combine(diff, static)
@@ -671,64 +704,113 @@ def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out):
             return _second_order_derivative(y, f.leader, f.relative[3:])
         return f
 
+    def field_vjp(t, y, diff, cot):
+        return jax.vjp(field, t, y, diff)[1](cot)
+
+    def weighted(pairs):
+        # sum of weight * tree over the pairs with a nonzero weight and a tree (not None).
+        used = [(float(w), x) for w, x in pairs if w != 0 and x is not None]
+        if not used:
+            return None
+        weights = [w for w, _ in used]
+
+        def leaf(*xs):
+            return functools.reduce(jnp.add, [w * x for w, x in zip(weights, xs, strict=True)])
+
+        return jax.tree.map(leaf, *(x for _, x in used))
+
     def dot(u, v):
         return sum(jnp.sum(x * z) for x, z in zip(jax.tree.leaves(u), jax.tree.leaves(v),
                                                    strict=True))
 
-    def weigh(row, stacked):
-        # sum_j row[j] stacked[j], leaf by leaf.
-        return jax.tree.map(lambda x: jnp.tensordot(row, x, axes=1), stacked)
+    def k_cotangent(i, state_bars):
+        # g_ks[i] + dt (b_err[i] g_err + sum_{m > i} a_mi ybar_m), ybar_m the cotangent
+        # of stage m's state (None: not known yet, or none).
+        later = weighted([(b_err[i], g_err)]
+                         + [(a[m, i], state_bars.get(m)) for m in range(i + 1, last + 1)])
+        if later is None:
+            return zeros_like(solver_state) if g_ks[i] is None else g_ks[i]
+        later = jax.tree.map(lambda x: dt * x, later)
+        return later if g_ks[i] is None else add(g_ks[i], later)
 
-    def column(w, like):
-        return w.reshape(-1, *[1] * like.ndim)
+    def written_out(dt_bar):
+        def not_finite(t, y, diff, cot):
+            return jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype),
+                                jax.eval_shape(field_vjp, t, y, diff, cot))
 
-    ks = jax.tree.map(lambda *k: jnp.stack(k), *ks)
-    g_y1, g_err, g_ks = jax.tree.map(
-        lambda g, o: jax.tree.map(jnp.zeros_like, o) if g is None else g, grad_out,
-        (y0, y0, tuple(solver_state for _ in range(last + 1))), is_leaf=lambda x: x is None,
-    )
+        state_bars = {}
+        t0_bar, diff_bar, y0_bar = jnp.zeros_like(t0), zeros_like(diff), None
+        for i in range(last, 0, -1):
+            combination = weighted(zip(a[i], ks, strict=True))
+            y_i = jax.tree.map(lambda y, w: y + dt * w, y0, combination)
+            # Always finite for a finite step: the predicate keeps the vjp's kernels apart.
+            t_i = t0 + float(c[i]) * dt
+            t_bar, y_bar, d_bar = jax.lax.cond(jnp.isfinite(t_i), field_vjp, not_finite,
+                                               t_i, y_i, diff, k_cotangent(i, state_bars))
+            if i == last and g_y1 is not None:
+                y_bar = add(y_bar, g_y1)  # y1 is the last stage's state (first same as last)
+            state_bars[i] = y_bar
+            dt_bar = dt_bar + dot(combination, y_bar) + float(c[i]) * t_bar
+            t0_bar = t0_bar + t_bar
+            y0_bar = y_bar if y0_bar is None else add(y0_bar, y_bar)
+            diff_bar = add(diff_bar, d_bar)
+        return dt_bar, t0_bar, y0_bar, diff_bar, k_cotangent(0, state_bars)
+
+    def looped(dt_bar):
+        dtype = jnp.result_type(*jax.tree.leaves(y0))
+        a_, c_ = jnp.asarray(a, dtype), jnp.asarray(c, dtype)
+
+        def stacked_weigh(row, stacked):  # sum_j row[j] stacked[j], leaf by leaf
+            return jax.tree.map(lambda x: jnp.tensordot(row, x, axes=1), stacked)
+
+        def column(w, like):
+            return w.reshape(-1, *[1] * like.ndim)
+
+        stacked = jax.tree.map(lambda *k: jnp.stack(k), *ks)
+        # The stage-derivative cotangents, all 14, built up as later stages hand theirs on.
+        k_bar = jax.tree.map(lambda *k: jnp.stack(k), *[
+            k_cotangent(i, {}) for i in range(last + 1)])
+
+        def spread(row, weighed, y_bar, k_bar, dt_bar):
+            # A stage state's cotangent handed on to the k_j and to dt.
+            dt_bar = dt_bar + dot(weighed, y_bar)
+            k_bar = jax.tree.map(lambda kb, yb: kb + dt * column(row, yb) * yb, k_bar, y_bar)
+            return k_bar, dt_bar
+
+        y0_bar = zeros_like(y0)
+        if g_y1 is not None:  # y1 is the last stage's state (first same as last)
+            k_bar, dt_bar = spread(a_[last], stacked_weigh(a_[last], stacked), g_y1, k_bar,
+                                   dt_bar)
+            y0_bar = g_y1
+
+        def backward(j, carry):
+            i = last - j
+            k_bar, dt_bar, y0_bar, t0_bar, diff_bar = carry
+            weighed = stacked_weigh(a_[i], stacked)
+            y_i = jax.tree.map(lambda y, w: y + dt * w, y0, weighed)
+            t_bar, y_bar, d_bar = field_vjp(t0 + c_[i] * dt, y_i, diff,
+                                            jax.tree.map(lambda kb: kb[i], k_bar))
+            k_bar, dt_bar = spread(a_[i], weighed, y_bar, k_bar, dt_bar + c_[i] * t_bar)
+            return k_bar, dt_bar, add(y0_bar, y_bar), t0_bar + t_bar, add(diff_bar, d_bar)
+
+        k_bar, dt_bar, y0_bar, t0_bar, diff_bar = jax.lax.fori_loop(
+            0, last, backward, (k_bar, dt_bar, y0_bar, jnp.zeros_like(t0), zeros_like(diff)))
+        return dt_bar, t0_bar, y0_bar, diff_bar, jax.tree.map(lambda kb: kb[0], k_bar)
+
     # y_error = dt sum_j b_err[j] k_j.
-    k_bar = jax.tree.map(lambda e, *g: jnp.stack(g) + dt * column(b_err, e) * e, g_err, *g_ks)
-    dt_bar = dot(weigh(b_err, ks), g_err)
-
-    def spread(row, weighed, y_bar, k_bar, dt_bar):
-        # The cotangent of a stage state y0 + dt * weighed, weighed = sum_j row[j] k_j,
-        # handed on to the k_j and to dt (y0's share is added by the caller).
-        dt_bar = dt_bar + dot(weighed, y_bar)
-        k_bar = jax.tree.map(lambda kb, yb: kb + dt * column(row, yb) * yb, k_bar, y_bar)
-        return k_bar, dt_bar
-
-    # y1 is the last stage's state (first same as last).
-    k_bar, dt_bar = spread(a[last], weigh(a[last], ks), g_y1, k_bar, dt_bar)
-    add = functools.partial(jax.tree.map, jnp.add)
-    zeros = functools.partial(jax.tree.map, jnp.zeros_like)
-
-    def backward(j, carry):
-        i = last - j
-        k_bar, dt_bar, y0_bar, t0_bar, diff_bar = carry
-        weighed = weigh(a[i], ks)
-        y_i = jax.tree.map(lambda y, w: y + dt * w, y0, weighed)
-        _, vjp = jax.vjp(field, t0 + c[i] * dt, y_i, diff)
-        t_bar, y_bar, d_bar = vjp(jax.tree.map(lambda kb: kb[i], k_bar))
-        k_bar, dt_bar = spread(a[i], weighed, y_bar, k_bar, dt_bar + c[i] * t_bar)
-        return k_bar, dt_bar, add(y0_bar, y_bar), t0_bar + t_bar, add(diff_bar, d_bar)
-
-    k_bar, dt_bar, y0_bar, t0_bar, diff_bar = jax.lax.fori_loop(
-        0, last, backward, (k_bar, dt_bar, g_y1, jnp.zeros_like(t0), zeros(diff))
-    )
+    dt_bar = jnp.zeros_like(dt)
+    if g_err is not None:
+        dt_bar = dot(weighted(zip(b_err, ks, strict=True)), g_err)
+    dt_bar, t0_bar, y0_bar, diff_bar, k0_bar = (written_out if unrolled else looped)(dt_bar)
     # Stage 0: the field at (t0, y0) after a jump, else the solver state carried over.
-    k0_bar = jax.tree.map(lambda kb: kb[0], k_bar)
-
-    def jumped():
-        _, vjp = jax.vjp(field, t0, y0, diff)
-        return vjp(k0_bar)
-
     t_bar, y_bar, d_bar = jax.lax.cond(
-        made_jump, jumped, lambda: (jnp.zeros_like(t0), zeros(y0), zeros(diff))
+        made_jump, lambda: field_vjp(t0, y0, diff, k0_bar),
+        lambda: (jnp.zeros_like(t0), zeros_like(y0), zeros_like(diff)),
     )
     state_bar = jax.tree.map(lambda k: jnp.where(made_jump, jnp.zeros_like(k), k), k0_bar)
     terms_bar, args_bar = add(diff_bar, d_bar)
-    return (terms_bar, t0_bar + t_bar - dt_bar, dt_bar, add(y0_bar, y_bar), args_bar, state_bar)
+    return (terms_bar, t0_bar + t_bar - dt_bar, dt_bar, add(y0_bar, y_bar), args_bar,
+            state_bar)
 
 
 def chunk_layout(n: int, chunk: int = CHUNK, parts: int = 1) -> tuple[int, int]:

@@ -221,13 +221,19 @@ def _toy_field(t, y, args):
     return FormationState(-p[0] * y.leader + jnp.sin(q[1] * t) * y.leader ** 2, rel)
 
 
-@pytest.mark.parametrize("second_order, made_jump", [(True, False), (False, True)])
-def test_step_backward_pass_matches_autodiff(second_order, made_jump):
-    # The checkpointed step's backward pass is the Runge-Kutta adjoint written out over
-    # a loop of stages. Reference: JAX's reverse mode of a plain Dopri8 step written
-    # here. The field depends on time and on parameters (args); every output (y1, the
-    # error estimate, all 14 stage derivatives) gets a random cotangent, as with dense
-    # output. The full solve's gradients are checked against finite differences above.
+@pytest.mark.parametrize("second_order, made_jump, all_outputs, unrolled", [
+    (True, False, True, False), (False, True, True, True), (True, False, False, True),
+    (False, True, False, False),
+])
+def test_step_backward_pass_matches_autodiff(second_order, made_jump, all_outputs, unrolled):
+    # The checkpointed step's backward pass is the Runge-Kutta adjoint written out, in
+    # both its forms (a loop over the stages, or unrolled). Reference: JAX's reverse
+    # mode of a plain Dopri8 step written here. The field depends on time and on
+    # parameters (args). With `all_outputs` every output (y1, the error estimate, all 14
+    # stage derivatives) gets a random cotangent, as with dense output; otherwise only
+    # y1 and the last stage (the next step's first), the others None, as in a solve
+    # with outputs at step ends. The full solve's gradients are checked against finite
+    # differences above.
     from formation_jax._dynamics import FormationState
 
     rng = np.random.default_rng(4)
@@ -255,17 +261,24 @@ def test_step_backward_pass_matches_autodiff(second_order, made_jump):
     shapes = eqx.filter_eval_shape(_solver._stages, inputs, jump, second_order)
     keys = iter(jax.random.split(jax.random.key(3), len(jax.tree.leaves(shapes))))
     g = jax.tree.map(lambda o: jax.random.normal(next(keys), o.shape, o.dtype), shapes)
+    g_reference = g
+    if not all_outputs:
+        g_y1, g_err, g_ks = g
+        g = (g_y1, None, (None,) * (len(g_ks) - 1) + (g_ks[-1],))
+        g_reference = (g_y1, jax.tree.map(jnp.zeros_like, g_err),
+                       tuple(jax.tree.map(jnp.zeros_like, k) for k in g_ks[:-1]) + (g_ks[-1],))
 
     @eqx.filter_jit
     def solver_step(inputs, g):
         out = _solver._stages(inputs, jump, second_order)
-        return out, _solver._stages_adjoint(inputs, jump, second_order, out[2], g)
+        return out, _solver._stages_adjoint(inputs, jump, second_order, out[2], g,
+                                            unrolled)
 
     out, got = solver_step(inputs, g)
-    # The reference runs op by op: XLA took ~7 minutes to compile it (the written-out
-    # step's transpose; the loop adjoint above compiles in seconds).
+    # The reference runs op by op: XLA took ~7 minutes to compile it (JAX's transpose
+    # of the written-out step; the hand-written adjoint compiles in seconds).
     want_out, vjp = eqx.filter_vjp(plain, inputs)
-    (want,) = vjp(g)
+    (want,) = vjp(g_reference)
     (y1, err, ks), (want_y1, want_err, want_ks) = out, want_out
     for w_, o_ in zip(jax.tree.leaves((want_y1, want_ks)), jax.tree.leaves((y1, ks)),
                       strict=True):
