@@ -122,7 +122,7 @@ def _forward(leader0, rel0, ts, body, options):
     return traj.leader, traj.relative
 
 
-def _variational_field(field):
+def _variational_field(field, linear_in_velocity=False):
     """Vector field of (formation, follower columns, leader columns).
 
     The follower columns `(6, 6, N)` (column, component, follower) are tangents of the
@@ -130,7 +130,8 @@ def _variational_field(field):
     the followers' equations with the leader held fixed. The leader columns, a
     `FormationState` of `(6, 6)` and `(6, 6, N)`, move the leader and, through it, every
     follower. Both obey the linearized equations, evaluated here with `jax.jvp` of the
-    formation's own field.
+    formation's own field; with `linear_in_velocity` (the undisturbed field) the
+    follower columns take three jvps instead of six (`_follower_columns_rate`).
 
     Why not forward-mode AD through the solver (`jax.jacfwd` of `propagate`): the same
     columns cost 25x the forward solve at N = 2,000 instead of ~13x, measured
@@ -152,7 +153,10 @@ def _variational_field(field):
         def f_rel(rel):
             return f(FormationState(state.leader, rel)).relative
 
-        d_rel = jax.vmap(lambda v: jax.jvp(f_rel, (state.relative,), (v,))[1])(rel_cols)
+        if linear_in_velocity:
+            d_rel = _follower_columns_rate(f_rel, state.relative, rel_cols)
+        else:
+            d_rel = jax.vmap(lambda v: jax.jvp(f_rel, (state.relative,), (v,))[1])(rel_cols)
         d_lead = None
         if lead_cols is not None:
             d_lead = jax.vmap(lambda v: jax.jvp(f, (state,), (v,))[1])(lead_cols)
@@ -161,17 +165,46 @@ def _variational_field(field):
     return vector_field
 
 
+def _follower_columns_rate(f_rel, rel, cols):
+    """d/dt of the follower columns `cols` (6, 6, N) (column, component, follower) for the
+    followers' field `f_rel` of `rel` (6, N), when the accelerations are linear in the
+    velocities with the same coefficients for every follower (the J2 relative equations:
+    the velocities enter through the Coriolis terms alone).
+
+    The columns' rate is J cols with J = [[0, I], [G, C]]: the position rows are the
+    columns' velocity rows; G (3 x 3 per follower, d acceleration / d position) takes
+    three jvps, one per position axis, where a jvp per column takes six; and C (d
+    acceleration / d velocity, 3 x 3) is the same for all, so it is taken at the first
+    follower alone."""
+    n, dtype = rel.shape[-1], rel.dtype
+
+    def acc(r):
+        return f_rel(r)[3:]
+
+    units = jnp.broadcast_to(jnp.eye(6, dtype=dtype)[:3, :, None], (3, 6, n))
+    g = jax.vmap(lambda v: jax.jvp(acc, (rel,), (v,))[1])(units)  # (axis k, accel m, N)
+    c = jax.jacfwd(lambda v: acc(jnp.concatenate([rel[:3, :1], v[:, None]]))[:, 0])(rel[3:, 0])
+    pos, vel = cols[:, :3], cols[:, 3:]
+    # Written as elementwise sums: einsum's batched dot over N ran 2x slower on CPU.
+    d_vel = jnp.stack([
+        sum(g[k, m] * pos[:, k] + c[m, k] * vel[:, k] for k in range(3)) for m in range(3)
+    ], axis=1)
+    return jnp.concatenate([vel, d_vel], axis=1)
+
+
 # Followers per solve of `_stm`: each chunk of followers (with the leader) is solved on
 # its own, one after another, so the solve's stage buffers (13 stages of 7 or 13 copies
-# of the state) stay in cache: 2,000 followers in one solve cost 15x the forward, in
-# chunks of 128 ~9x (benchmarks/bench_gradients.py; halved with the leader's columns).
-# A chunk's steps are controlled on its own followers, so each still meets the tolerance.
-_STM_CHUNK = 128
+# of the state) stay in cache. 2,000 followers in one solve cost 15x the forward; in
+# chunks (one core, one process, medians of 7, 2026-12-24): 64: 10.3x, 128: 9.0x,
+# 256: 7.9-8.0x, 512: 7.9-8.3x, 1,024: 8.2x, 2,048: 9.0x. With the leader's columns a
+# quarter of that (chunks of 64 were the fastest, 2026-12-15). A chunk's steps are
+# controlled on its own followers, so each still meets the tolerance.
+_STM_CHUNK = 256
 
 
 @eqx.filter_jit
 def _stm(leader0, rel0, ts, body, options, wrt_leader):
-    n, size = rel0.shape[0], _STM_CHUNK // 2 if wrt_leader else _STM_CHUNK
+    n, size = rel0.shape[0], max(1, _STM_CHUNK // 4) if wrt_leader else _STM_CHUNK
     if n <= size or options.get("disturbance") is not None:
         # (Per-follower disturbance parameters would need chunking alongside.)
         return _stm_solve(leader0, rel0, ts, body, options, wrt_leader)
@@ -221,7 +254,7 @@ def _stm_solve(leader0, rel0, ts, body, options, wrt_leader):
     rel_cols = jnp.broadcast_to(eye[:, :, None], (6, 6, n))
     lead_cols = FormationState(eye, jnp.zeros((6, 6, n), dtype)) if wrt_leader else None
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_variational_field(field)),
+        diffrax.ODETerm(_variational_field(field, linear_in_velocity=disturbance is None)),
         solver,
         t0=ts[0],
         t1=ts[-1],
@@ -270,9 +303,9 @@ def stm(
     matrices are the exact derivatives of the discrete solution, so they agree with
     reverse mode to rounding and with finite differences to the solver's tolerance.
     One solve carries 6 tangent columns (12 with `wrt_leader`), whatever the number of
-    followers. Followers are solved in chunks of 128 (64 with `wrt_leader`), one after
+    followers. Followers are solved in chunks of 256 (64 with `wrt_leader`), one after
     another, each with its own steps (controlled on its followers), which keeps the
-    solve in cache: ~9x the forward solve's time at N = 2,000 without the leader's
+    solve in cache: ~8x the forward solve's time at N = 2,000 without the leader's
     columns (benchmarks/bench_gradients.py). `leader` is the first chunk's.
 
     **Arguments:** as `propagate`: `leader0` `(6,)`, `rel0` `(N, 6)` or `(6,)`, `ts`
