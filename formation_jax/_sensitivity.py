@@ -197,9 +197,10 @@ def _follower_columns_rate(f_rel, rel, cols):
 # of the state) stay in cache. 2,000 followers in one solve cost 15x the forward; in
 # chunks (one core, one process, medians of 7, 2026-12-24): 64: 10.3x, 128: 9.0x,
 # 256: 7.9-8.0x, 512: 7.9-8.3x, 1,024: 8.2x, 2,048: 9.0x; at 10,000 followers (medians
-# of 3) 128: 10.3x, 256: 8.8x, 512: 9.3x. With the leader's columns a
-# quarter of that (chunks of 64 were the fastest, 2026-12-15). A chunk's steps are
-# controlled on its own followers, so each still meets the tolerance.
+# of 3) 128: 10.3x, 256: 8.8x, 512: 9.3x. With the leader's columns (13 copies of the
+# state) the chunks are a quarter of this, 64 followers, the fastest of 32/64/128 on
+# 2026-12-15. A chunk's steps are controlled on its own followers, so each still meets
+# the tolerance.
 _STM_CHUNK = 256
 
 
