@@ -24,7 +24,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
 from ._disturbance import check_disturbance
-from ._dynamics import FormationState, disturbed_formation_field, formation_field
+from ._dynamics import FormationState, disturbed_formation_field, formation_field, leader_terms
 from ._elements import leader_mean_motion
 from ._frames import check_leader
 from ._propagate import (
@@ -154,7 +154,8 @@ def _variational_field(field, linear_in_velocity=False):
             return f(FormationState(state.leader, rel)).relative
 
         if linear_in_velocity:
-            d_rel = _follower_columns_rate(f_rel, state.relative, rel_cols)
+            d_rel = _follower_columns_rate(f_rel, state.relative, rel_cols,
+                                           leader_terms(state.leader, args))
         else:
             d_rel = jax.vmap(lambda v: jax.jvp(f_rel, (state.relative,), (v,))[1])(rel_cols)
         d_lead = None
@@ -165,17 +166,18 @@ def _variational_field(field, linear_in_velocity=False):
     return vector_field
 
 
-def _follower_columns_rate(f_rel, rel, cols):
+def _follower_columns_rate(f_rel, rel, cols, terms):
     """d/dt of the follower columns `cols` (6, 6, N) (column, component, follower) for the
-    followers' field `f_rel` of `rel` (6, N), when the accelerations are linear in the
-    velocities with the same coefficients for every follower (the J2 relative equations:
-    the velocities enter through the Coriolis terms alone).
+    followers' field `f_rel` of `rel` (6, N), when the velocities enter the accelerations
+    only through the Coriolis term -2 w x v of the LVLH frame, whose rate w = (w_x, 0,
+    w_z) is the leader's (`terms`): true of the undisturbed field, where the forces
+    depend on positions alone.
 
     The columns' rate is J cols with J = [[0, I], [G, C]]: the position rows are the
     columns' velocity rows; G (3 x 3 per follower, d acceleration / d position) takes
-    three jvps, one per position axis, where a jvp per column takes six; and C (d
-    acceleration / d velocity, 3 x 3) is the same for all, so it is taken at the first
-    follower alone."""
+    three jvps, one per position axis, where a jvp per column takes six; and C = -2 [w]x
+    is the same for every follower. (Taking C with a jvp at one follower instead added a
+    field evaluation to every stage and ~4.5 s to the first `stm` call at N = 3.)"""
     n, dtype = rel.shape[-1], rel.dtype
 
     def acc(r):
@@ -183,13 +185,14 @@ def _follower_columns_rate(f_rel, rel, cols):
 
     units = jnp.broadcast_to(jnp.eye(6, dtype=dtype)[:3, :, None], (3, 6, n))
     g = jax.vmap(lambda v: jax.jvp(acc, (rel,), (v,))[1])(units)  # (axis k, accel m, N)
-    c = jax.jacfwd(lambda v: acc(jnp.concatenate([rel[:3, :1], v[:, None]]))[:, 0])(rel[3:, 0])
-    pos, vel = cols[:, :3], cols[:, 3:]
+    pos, (dx, dy, dz) = cols[:, :3], (cols[:, 3 + k] for k in range(3))
+    w_x, w_z = terms.w_x, terms.w_z
+    coriolis = (2 * w_z * dy, 2 * w_x * dz - 2 * w_z * dx, -2 * w_x * dy)
     # Written as elementwise sums: einsum's batched dot over N ran 2x slower on CPU.
     d_vel = jnp.stack([
-        sum(g[k, m] * pos[:, k] + c[m, k] * vel[:, k] for k in range(3)) for m in range(3)
+        sum(g[k, m] * pos[:, k] for k in range(3)) + coriolis[m] for m in range(3)
     ], axis=1)
-    return jnp.concatenate([vel, d_vel], axis=1)
+    return jnp.concatenate([cols[:, 3:], d_vel], axis=1)
 
 
 # Followers per solve of `_stm`: each chunk of followers (with the leader) is solved on
