@@ -124,6 +124,15 @@ def _inv_pow_diffs(r, d):
     return -dr * s3 * inv3, -dr * s5 * inv5, -dr * s7 * inv5 * inv_rj**2
 
 
+def coriolis_acceleration(terms: LeaderTerms, dx, dy, dz):
+    """The LVLH Coriolis acceleration -2 w x v (km/s^2), as its three components, for
+    relative velocities `dx, dy, dz` (km/s, any shape) in the frame of rate w = (w_x, 0,
+    w_z) (`terms`). It is the only place where the velocities enter the undisturbed
+    relative accelerations, which `stm` relies on."""
+    w_x, w_z = terms.w_x, terms.w_z
+    return 2 * w_z * dy, 2 * w_x * dz - 2 * w_z * dx, -2 * w_x * dy
+
+
 def follower_derivative(
     rel: Float[ArrayLike, "6"], terms: LeaderTerms, body: Body, accel=None
 ) -> Float[Array, "6"]:
@@ -153,15 +162,13 @@ def follower_derivative(
     d_zeta = 2 * k * (dz_eci * (inv_r5 + g5) + z_leader * g5)
     eta_j2 = eta2 + d_eta2
 
+    c_x, c_y, c_z = coriolis_acceleration(terms, dx, dy, dz)
     ddx = (
-        2 * dy * w_z - x * (eta_j2 - w_z**2) + y * a_z - z * w_x * w_z
+        c_x - x * (eta_j2 - w_z**2) + y * a_z - z * w_x * w_z
         - d_zeta * si * st - r * d_eta2
     )
-    ddy = (
-        -2 * dx * w_z + 2 * dz * w_x - x * a_z - y * (eta_j2 - w_z**2 - w_x**2) + z * a_x
-        - d_zeta * si * ct
-    )
-    ddz = -2 * dy * w_x - x * w_x * w_z - y * a_x - z * (eta_j2 - w_x**2) - d_zeta * ci
+    ddy = c_y - x * a_z - y * (eta_j2 - w_z**2 - w_x**2) + z * a_x - d_zeta * si * ct
+    ddz = c_z - x * w_x * w_z - y * a_x - z * (eta_j2 - w_x**2) - d_zeta * ci
     if accel is not None:
         ddx, ddy, ddz = ddx + accel[0], ddy + accel[1], ddz + accel[2]
     return jnp.stack([dx, dy, dz, ddx, ddy, ddz])

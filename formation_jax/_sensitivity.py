@@ -24,7 +24,13 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
 from ._disturbance import check_disturbance
-from ._dynamics import FormationState, disturbed_formation_field, formation_field, leader_terms
+from ._dynamics import (
+    FormationState,
+    coriolis_acceleration,
+    disturbed_formation_field,
+    formation_field,
+    leader_terms,
+)
 from ._elements import leader_mean_motion
 from ._frames import check_leader
 from ._propagate import (
@@ -122,7 +128,7 @@ def _forward(leader0, rel0, ts, body, options):
     return traj.leader, traj.relative
 
 
-def _variational_field(field, linear_in_velocity=False):
+def _variational_field(field, velocity_via_coriolis_only=False):
     """Vector field of (formation, follower columns, leader columns).
 
     The follower columns `(6, 6, N)` (column, component, follower) are tangents of the
@@ -130,8 +136,9 @@ def _variational_field(field, linear_in_velocity=False):
     the followers' equations with the leader held fixed. The leader columns, a
     `FormationState` of `(6, 6)` and `(6, 6, N)`, move the leader and, through it, every
     follower. Both obey the linearized equations, evaluated here with `jax.jvp` of the
-    formation's own field; with `linear_in_velocity` (the undisturbed field) the
-    follower columns take three jvps instead of six (`_follower_columns_rate`).
+    formation's own field; with `velocity_via_coriolis_only` (true of the undisturbed
+    field, whose velocities enter the accelerations only through the frame's Coriolis
+    term) the follower columns take three jvps instead of six (`_follower_columns_rate`).
 
     Why not forward-mode AD through the solver (`jax.jacfwd` of `propagate`): the same
     columns cost 25x the forward solve at N = 2,000 instead of ~13x, measured
@@ -153,7 +160,7 @@ def _variational_field(field, linear_in_velocity=False):
         def f_rel(rel):
             return f(FormationState(state.leader, rel)).relative
 
-        if linear_in_velocity:
+        if velocity_via_coriolis_only:
             d_rel = _follower_columns_rate(f_rel, state.relative, rel_cols,
                                            leader_terms(state.leader, args))
         else:
@@ -186,8 +193,7 @@ def _follower_columns_rate(f_rel, rel, cols, terms):
     units = jnp.broadcast_to(jnp.eye(6, dtype=dtype)[:3, :, None], (3, 6, n))
     g = jax.vmap(lambda v: jax.jvp(acc, (rel,), (v,))[1])(units)  # (axis k, accel m, N)
     pos, (dx, dy, dz) = cols[:, :3], (cols[:, 3 + k] for k in range(3))
-    w_x, w_z = terms.w_x, terms.w_z
-    coriolis = (2 * w_z * dy, 2 * w_x * dz - 2 * w_z * dx, -2 * w_x * dy)
+    coriolis = coriolis_acceleration(terms, dx, dy, dz)
     # Written as elementwise sums: einsum's batched dot over N ran 2x slower on CPU.
     d_vel = jnp.stack([
         sum(g[k, m] * pos[:, k] for k in range(3)) + coriolis[m] for m in range(3)
@@ -259,7 +265,7 @@ def _stm_solve(leader0, rel0, ts, body, options, wrt_leader):
     rel_cols = jnp.broadcast_to(eye[:, :, None], (6, 6, n))
     lead_cols = FormationState(eye, jnp.zeros((6, 6, n), dtype)) if wrt_leader else None
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_variational_field(field, linear_in_velocity=disturbance is None)),
+        diffrax.ODETerm(_variational_field(field, velocity_via_coriolis_only=disturbance is None)),
         solver,
         t0=ts[0],
         t1=ts[-1],

@@ -29,11 +29,13 @@ independent solve per device.
 import dataclasses
 import functools
 import math
+import weakref
 from typing import Any, ClassVar
 
 import diffrax
 import equinox as eqx
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
@@ -546,6 +548,141 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
         return y1, y_error, dense_info, ks[-1], diffrax.RESULTS.successful
 
 
+def kernel_cond(pred, true_fn, false_fn, *operands):
+    """`lax.cond(pred, true_fn, false_fn, *operands)`, kept a `cond` under `jax.vmap`.
+
+    The fused step keeps the field in kernels of its own by evaluating it in a `cond`
+    (see the module docstring). Batched, a `cond` whose predicate is batched becomes a
+    `select` of both branches, inlined: under a user's `jax.vmap` of `propagate` (each
+    lane has its own times, so the predicate is batched) XLA then fused the field into
+    every later stage, and compiling took 55 s instead of 4.5 s (three followers).
+    Batched here, it stays a `cond`, on whether all lanes, none or some take the true
+    branch; the last runs both branches and selects per lane, as the `select` would.
+    Derivatives are those of the plain `cond`, with one difference under a vmap of
+    reverse mode: a lane's unselected branch is not cut from the graph, so a branch
+    whose derivative is not finite there (NaN times its operands, say) spreads NaN to
+    the shared parameters' cotangents. The solver's branches (the field at finite
+    times, a NaN constant) have none.
+
+    The values the branches close over are passed on as operands: a batched one must
+    be (`jax.custom_batching.custom_vmap`)."""
+    true_fn, true_consts = _closure_converted(true_fn, operands)
+    false_fn, false_consts = _closure_converted(false_fn, operands)
+    n, n_true, n_false = len(operands), len(true_consts), len(false_consts)
+    return _kernel_cond(_Branch(true_fn, n, n, n + n_true),
+                        _Branch(false_fn, n, n + n_true, n + n_true + n_false), pred,
+                        *operands, *true_consts, *false_consts)
+
+
+# Closure conversions made by `_closure_converted`, by branch function and argument
+# types: a branch is traced once per step, not once per stage.
+_CONVERTED = weakref.WeakKeyDictionary()
+
+
+def _closure_converted(fn, operands):
+    """`(converted, consts)`: `converted(*operands, *consts)` is `fn(*operands)`, with
+    every value `fn` closes over (tracers of any dtype, arrays) in `consts`.
+    (`jax.closure_convert` hoists only the values that may carry a tangent, which a
+    batched value outside `jit` does not.)"""
+    flat, tree = jax.tree.flatten(operands)
+    key = (tree, tuple((jnp.shape(x), jnp.result_type(x)) for x in flat))
+    cache = _CONVERTED.setdefault(fn, {})
+    if key not in cache:
+        closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*operands)
+        jaxpr, out_tree, n = closed.jaxpr, jax.tree.structure(out_shape), len(operands)
+
+        def converted(*args):
+            run = jax.extend.core.jaxpr_as_fun(jax.extend.core.ClosedJaxpr(jaxpr, args[n:]))
+            return jax.tree.unflatten(out_tree, run(*jax.tree.leaves(args[:n])))
+
+        cache[key] = converted, tuple(closed.consts)
+    return cache[key]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Branch:
+    """A closure-converted branch of `kernel_cond`, called with the operands and both
+    branches' constants. Compared by value, so that JAX's trace cache sees the same
+    branch at every stage of a step (the field is traced once per step, not per stage)."""
+
+    fn: Any
+    n_operands: int
+    lo: int
+    hi: int
+
+    def __call__(self, *args):
+        return self.fn(*args[: self.n_operands], *args[self.lo: self.hi])
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _kernel_cond(true_fn, false_fn, pred, *operands):
+    @jax.custom_batching.custom_vmap
+    def cond(pred, *operands):
+        return jax.lax.cond(pred, true_fn, false_fn, *operands)
+
+    @cond.def_vmap
+    def batched(axis_size, in_batched, pred, *operands):
+        pred_batched, *ops_batched = in_batched
+        if not any(jax.tree.leaves(ops_batched)):
+            # Only the predicate is batched: the operands as one lane each.
+            operands = jax.tree.map(lambda x: jnp.broadcast_to(x, (axis_size, *x.shape)),
+                                    operands)
+            ops_batched = jax.tree.map(lambda _: True, ops_batched)
+        axes = jax.tree.map(lambda b: 0 if b else None, tuple(ops_batched))
+        leaves, tree = jax.tree.flatten(axes, is_leaf=lambda x: x is None)
+        on_true, on_false = _Vmapped(true_fn, tuple(leaves), tree), _Vmapped(
+            false_fn, tuple(leaves), tree)
+        out_batched = jax.tree.map(lambda _: True, jax.eval_shape(on_true, *operands))
+        if not pred_batched:
+            return jax.lax.cond(pred, on_true, on_false, *operands), out_batched
+        branches = (dataclasses.replace(on_true, takes_pred=True),
+                    dataclasses.replace(on_false, takes_pred=True),
+                    _PerLane(on_true, on_false))
+        branch = jnp.where(jnp.all(pred), 0, jnp.where(jnp.any(pred), 2, 1))
+        return jax.lax.switch(branch, branches, pred, *operands), out_batched
+
+    return cond(pred, *operands)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Vmapped:
+    """`jax.vmap(fn, in_axes)` of a branch, compared by value (see `_Branch`), the
+    in_axes flattened to be hashable. With `takes_pred`, a first argument (the batched
+    predicate, which all three branches of the batched switch receive) is dropped."""
+
+    fn: Any
+    axes: tuple
+    axes_tree: Any
+    takes_pred: bool = False
+
+    def __call__(self, *args):
+        if self.takes_pred:
+            args = args[1:]
+        in_axes = jax.tree.unflatten(self.axes_tree, self.axes)
+        return jax.vmap(self.fn, in_axes=in_axes)(*args)
+
+
+@dataclasses.dataclass(frozen=True)
+class _PerLane:
+    """Both batched branches, selected lane by lane on the predicate."""
+
+    on_true: _Vmapped
+    on_false: _Vmapped
+
+    def __call__(self, pred, *operands):
+        return jax.tree.map(
+            lambda a, b: jnp.where(pred.reshape(-1, *[1] * (a.ndim - 1)), a, b),
+            self.on_true(*operands), self.on_false(*operands))
+
+
+@_kernel_cond.defjvp
+def _kernel_cond_jvp(true_fn, false_fn, primals, tangents):
+    pred, *operands = primals
+    _, *operand_tangents = tangents
+    return jax.jvp(lambda *ops: jax.lax.cond(pred, true_fn, false_fn, *ops),
+                   tuple(operands), tuple(operand_tangents))
+
+
 def _second_order_derivative(y, leader_rate, accelerations):
     """The derivative of state `y` in the second-order layout: the relative positions'
     rates are the state's own velocities, so the field supplies only the leader's rate
@@ -557,7 +694,8 @@ def _stages(inputs, made_jump, second_order=False):
     """(y1, error estimate, the stage derivatives) of one Dopri8 step."""
     terms, t0, t1, y0, args, solver_state = inputs
     tableau = diffrax.Dopri8.tableau
-    f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state)
+    f0 = kernel_cond(made_jump, lambda y0, state: terms.vf(t0, y0, args),
+                     lambda y0, state: state, y0, solver_state)
     dt = t1 - t0
 
     def evaluated(t, y):
@@ -570,11 +708,11 @@ def _stages(inputs, made_jump, second_order=False):
 
     def field(t, y):
         # The predicate is always true for a finite step; XLA cannot prove it, so
-        # the field stays a computation of its own (see the module docstring). The
-        # branches are the same two functions at every stage, taking (t, y) as
-        # operands: JAX's trace cache then traces the field once per step, not once
-        # per stage (13x less tracing; the compiled program is the same).
-        f = jax.lax.cond(jnp.isfinite(t), evaluated, not_finite, t, y)
+        # the field stays a computation of its own (see the module docstring), also
+        # under a vmap (`kernel_cond`). The branches are the same two functions at
+        # every stage, taking (t, y) as operands: the field is then traced once per
+        # step, not once per stage (13x less tracing; the compiled program is the same).
+        f = kernel_cond(jnp.isfinite(t), evaluated, not_finite, t, y)
         if second_order:
             return _second_order_derivative(y, *f)
         return f

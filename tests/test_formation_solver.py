@@ -6,6 +6,7 @@ import functools
 import diffrax
 import equinox as eqx
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -294,3 +295,64 @@ def test_step_backward_pass_matches_autodiff(second_order, made_jump, all_output
         np.testing.assert_allclose(g_, w_, rtol=1e-10, atol=1e-12 * np.max(np.abs(w_)))
     state_bar = jax.tree.leaves(got[5])
     assert all(float(jnp.max(jnp.abs(x))) == 0 for x in state_bar) == made_jump
+
+
+def _eqn_names(jaxpr):
+    """Names of all primitives in `jaxpr`, its sub-jaxprs included."""
+    names = [eqn.primitive.name for eqn in jaxpr.eqns]
+    for sub in jax.extend.core.subjaxprs(jaxpr):
+        names.extend(_eqn_names(sub))
+    return names
+
+
+def test_kernel_cond_under_vmap_is_a_cond_with_the_per_lane_results():
+    # The field's kernel boundary: under vmap, with a predicate that differs between lanes,
+    # it must still give each lane its own branch (as lax.cond does), and must stay a cond
+    # in the program rather than become a select of both branches, inlined.
+    scale = jnp.array([1.5, -0.5])  # closed over, batched below through `w`
+
+    def branches(w):
+        # The false branch as the solver's: NaN whatever its operands.
+        return (lambda t, y: jnp.sin(y) * t * w + scale,
+                lambda t, y: jnp.full_like(y, jnp.nan))
+
+    def plain(pred, t, y, w):
+        return jax.lax.cond(pred, *branches(w), t, y)
+
+    def ours(pred, t, y, w):
+        return _solver.kernel_cond(pred, *branches(w), t, y)
+
+    t, y, w = jnp.array([1.0, 2.0, 3.0]), jnp.arange(6.0).reshape(3, 2), jnp.array([2.0, 3.0, 5.0])
+    for pred in ([True, False, True], [True] * 3, [False] * 3):
+        pred = jnp.array(pred)
+        expected = jnp.stack([plain(p, a, b, c) for p, a, b, c in zip(pred, t, y, w, strict=True)])
+        got = jax.vmap(ours)(pred, t, y, w)
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(expected))
+        np.testing.assert_allclose(got[~jnp.isnan(got)], expected[~jnp.isnan(expected)],
+                                   rtol=1e-15)
+    # Predicate unbatched, operands batched; and operands unbatched, predicate batched.
+    np.testing.assert_allclose(jax.vmap(ours, in_axes=(None, 0, 0, 0))(True, t, y, w),
+                               jax.vmap(plain, in_axes=(None, 0, 0, 0))(True, t, y, w))
+    pred = jnp.array([True, False])
+    got = jax.vmap(ours, in_axes=(0, None, None, None))(pred, t[0], y[0], w[0])
+    np.testing.assert_allclose(got[0], plain(True, t[0], y[0], w[0]))
+    assert np.all(np.isnan(got[1]))
+    # Derivatives: those of the plain cond, with vmap outside and inside.
+    pred = jnp.array([True, True, True])
+
+    def loss(fn):
+        return lambda y, w: jnp.sum(jax.vmap(fn)(pred, t, y, w) ** 2)
+
+    for a, b in zip(jax.grad(loss(ours), (0, 1))(y, w), jax.grad(loss(plain), (0, 1))(y, w),
+                    strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14)
+    tangent = jnp.ones_like(y)
+    np.testing.assert_allclose(
+        jax.vmap(lambda p, a, b, c, d: jax.jvp(lambda b: ours(p, a, b, c), (b,), (d,))[1])(
+            pred, t, y, w, tangent),
+        jax.vmap(lambda p, a, b, c, d: jax.jvp(lambda b: plain(p, a, b, c), (b,), (d,))[1])(
+            pred, t, y, w, tangent), rtol=1e-14)
+    # In the program: the plain cond, batched, holds no cond at all; ours does.
+    batched = jnp.array([True, False, True])
+    assert "cond" not in _eqn_names(jax.make_jaxpr(jax.vmap(plain))(batched, t, y, w).jaxpr)
+    assert "cond" in _eqn_names(jax.make_jaxpr(jax.vmap(ours))(batched, t, y, w).jaxpr)
