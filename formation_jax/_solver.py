@@ -632,14 +632,15 @@ def _kernel_cond(true_fn, false_fn, pred, *operands):
         leaves, tree = jax.tree.flatten(axes, is_leaf=lambda x: x is None)
         on_true, on_false = _Vmapped(true_fn, tuple(leaves), tree), _Vmapped(
             false_fn, tuple(leaves), tree)
-        out_batched = jax.tree.map(lambda _: True, jax.eval_shape(on_true, *operands))
         if not pred_batched:
-            return jax.lax.cond(pred, on_true, on_false, *operands), out_batched
-        branches = (dataclasses.replace(on_true, takes_pred=True),
-                    dataclasses.replace(on_false, takes_pred=True),
-                    _PerLane(on_true, on_false))
-        branch = jnp.where(jnp.all(pred), 0, jnp.where(jnp.any(pred), 2, 1))
-        return jax.lax.switch(branch, branches, pred, *operands), out_batched
+            out = jax.lax.cond(pred, on_true, on_false, *operands)
+        else:
+            branches = (dataclasses.replace(on_true, takes_pred=True),
+                        dataclasses.replace(on_false, takes_pred=True),
+                        _PerLane(on_true, on_false))
+            branch = jnp.where(jnp.all(pred), 0, jnp.where(jnp.any(pred), 2, 1))
+            out = jax.lax.switch(branch, branches, pred, *operands)
+        return out, jax.tree.map(lambda _: True, out)
 
     return cond(pred, *operands)
 
