@@ -3,7 +3,8 @@
 A user who studies K scenarios (here K leaders, each with the same small formation)
 can `jax.vmap` one `propagate` over them or loop over them in Python. Compared, in one
 process and on the same inputs (LEO and two other leaders, 3 followers, 1.5 orbits, 11
-outputs, fixed rtol 1e-10 so that both take the same steps):
+outputs, fixed rtol 1e-10; under vmap each lane keeps its own steps, so both solve the same
+problems with the same step control):
 
 - `jax.jit(jax.vmap(one))`: first call (trace and compile) and median warm call;
 - a Python loop of `jax.jit(one)` over the K leaders: first call (compiles once) and
