@@ -555,7 +555,8 @@ def kernel_cond(pred, true_fn, false_fn, *operands):
     (see the module docstring). Batched, a `cond` whose predicate is batched becomes a
     `select` of both branches, inlined: under a user's `jax.vmap` of `propagate` (each
     lane has its own times, so the predicate is batched) XLA then fused the field into
-    every later stage, and compiling took 55 s instead of 4.5 s (three followers).
+    every later stage: at three followers the vmapped solve compiled in 68 s against
+    6 s unbatched, and ran slower than a Python loop (benchmarks/README.md, 2026-12-24).
     Batched here, it stays a `cond`, on whether all lanes, none or some take the true
     branch; the last runs both branches and selects per lane, as the `select` would.
     Derivatives are those of the plain `cond`, with one difference under a vmap of

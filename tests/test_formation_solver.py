@@ -309,7 +309,9 @@ def test_kernel_cond_under_vmap_is_a_cond_with_the_per_lane_results():
     # The field's kernel boundary: under vmap, with a predicate that differs between lanes,
     # it must still give each lane its own branch (as lax.cond does), and must stay a cond
     # in the program rather than become a select of both branches, inlined.
-    scale = jnp.array([1.5, -0.5])  # closed over, batched below through `w`
+    # The branches close over `scale` (unbatched) and `w` (batched below), as the solver's
+    # close over the field's arguments.
+    scale = jnp.array([1.5, -0.5])
 
     def branches(w):
         # The false branch as the solver's: NaN whatever its operands.
