@@ -182,29 +182,86 @@ def calibration_times(ts):
     return ts[jnp.round(jnp.linspace(0, n - 1, CAL_TIMES)).astype(int)]
 
 
-@eqx.filter_jit
-def _calibrate(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, disturbance,
-               accuracy):
+def _probe_solve(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, disturbance,
+                 rtol):
+    """One calibration solve at `rtol` (array): positions `(CAL_TIMES, CAL_FOLLOWERS, 3)`
+    km and whether it succeeded."""
+    # The user's adjoint does not matter: nothing is differentiated through here.
+    _, _, rel, _, result, _ = solve(
+        leader0, rel_cal, ts, body, rtol, ATOL_PER_RTOL * rtol, solver, max_steps,
+        diffrax.RecursiveCheckpointAdjoint(), False, diffrax.NoProgressMeter(), dt0,
+        True, disturbance, True,  # host_checked: traced without checks (see below)
+    )
+    return rel[..., :3], result == diffrax.RESULTS.successful
+
+
+def _probe_tolerances_of(leader0, rel_cal, ts, accuracy, body):
     sep_max = jnp.max(jnp.linalg.norm(rel_cal[:, :3], axis=-1))
-    rtols = probe_rtols(leader0, sep_max, ts[0], ts[-1], accuracy, body)
+    return probe_rtols(leader0, sep_max, ts[0], ts[-1], accuracy, body)
 
-    def one(rtol):
-        # The user's adjoint does not matter: nothing is differentiated through here.
-        _, _, rel, _, result, _ = solve(
-            leader0, rel_cal, ts, body, rtol, ATOL_PER_RTOL * rtol, solver, max_steps,
-            diffrax.RecursiveCheckpointAdjoint(), False, diffrax.NoProgressMeter(), dt0,
-            True, disturbance, True,  # host_checked: traced without checks (see below)
-        )
-        return rel[..., :3], result == diffrax.RESULTS.successful
 
-    pos, ok = jax.lax.map(one, rtols)
-    errors = jnp.max(jnp.linalg.norm(pos[:2] - pos[2], axis=-1), axis=(1, 2))
+def _fit_probes(rtols, positions, ok, accuracy):
+    """Tolerances from the three probes' positions (each `(CAL_TIMES, CAL_FOLLOWERS,
+    3)`, loose to tight) and their success flags."""
+    loose, mid, tight = positions
+    errors = jnp.stack([jnp.max(jnp.linalg.norm(p - tight, axis=-1)) for p in (loose, mid)])
     rtol, predicted = fit_rtol(rtols, errors, accuracy)
     # A failed calibration solve (max_steps) is left to the main solve to report; the
     # tolerance falls back to the tightest probe.
-    rtol = jnp.where(jnp.all(ok), rtol, rtols[2])
-    predicted = jnp.where(jnp.all(ok), predicted, jnp.nan)
+    all_ok = ok[0] & ok[1] & ok[2]
+    rtol = jnp.where(all_ok, rtol, rtols[2])
+    predicted = jnp.where(all_ok, predicted, jnp.nan)
     return Tolerances(rtol, ATOL_PER_RTOL * rtol, predicted)
+
+
+@eqx.filter_jit
+def _calibrate(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, disturbance,
+               accuracy):
+    """The calibration as one program, for traced inputs (under a user's jit or vmap)."""
+    rtols = _probe_tolerances_of(leader0, rel_cal, ts, accuracy, body)
+    pos, ok = jax.lax.map(
+        lambda rtol: _probe_solve(solve, leader0, rel_cal, ts, body, solver, max_steps,
+                                  dt0, disturbance, rtol), rtols)
+    return _fit_probes(rtols, (pos[0], pos[1], pos[2]), (ok[0], ok[1], ok[2]), accuracy)
+
+
+_probe = eqx.filter_jit(_probe_solve)
+_probe_tolerances = jax.jit(lambda *args: tuple(_probe_tolerances_of(*args)))
+_fit = jax.jit(_fit_probes)
+# The compiled probe solve per signature of its arguments (see _signature).
+_PROBES = {}
+
+
+@functools.cache
+def _probe_pool():
+    return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="formation_jax-probe")
+
+
+def _calibrate_concrete(solve, leader0, rel_cal, ts, body, solver, max_steps, dt0,
+                        disturbance, accuracy):
+    """The calibration of concrete inputs, its three probe solves run two at a time.
+
+    Each probe is a small program (a few followers, fixed costs per step), and XLA runs
+    one program on one core whatever the number of CPU devices; two programs called from
+    two Python threads do run side by side. So the tightest probe, the longest, runs in
+    a worker thread while this one runs the other two (N = 2,000 LEO: 11.1 against
+    16.5 ms, benchmarks/README.md). The worker calls the compiled executable, never the
+    jitted function: a trace there would miss this thread's JAX context (e.g. an
+    `enable_x64` block) and equinox's check mode set by `in_graph_checks_off`."""
+    rtols = _probe_tolerances(leader0, rel_cal, ts, accuracy, body)
+    args = (solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, disturbance)
+    key = _signature(_probe, (*args, rtols[0]))
+    if key is None:
+        probes = [_probe(*args, rtol) for rtol in rtols]
+    else:
+        if key not in _PROBES:
+            _PROBES[key] = _probe.lower(*args, rtols[0]).compile()
+        compiled = _PROBES[key]
+        tight = _probe_pool().submit(lambda: jax.block_until_ready(compiled(*args, rtols[2])))
+        probes = [jax.block_until_ready(compiled(*args, rtol)) for rtol in rtols[:2]]
+        probes.append(tight.result())
+    positions, ok = zip(*probes, strict=True)
+    return _fit(rtols, positions, ok, accuracy)
 
 
 def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, disturbance,
@@ -237,9 +294,12 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
         # 9.7 ms with the fused step, same process, 2026-12-18).
         solver = diffrax.Dopri8()
     disturbance = stop(_subset_disturbance(disturbance, idx))
+    concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(
+        (leader0, rel_cal, ts_cal, body, disturbance)))
     with in_graph_checks_off(True):
-        return _calibrate(solve, leader0, rel_cal, ts_cal, body, solver, max_steps,
-                          dt0, disturbance, jnp.asarray(accuracy, rel.dtype))
+        return (_calibrate_concrete if concrete else _calibrate)(
+            solve, leader0, rel_cal, ts_cal, body, solver, max_steps, dt0, disturbance,
+            jnp.asarray(accuracy, rel.dtype))
 
 
 def compile_while_calibrating(jitted, args, calibrate, checks_off: bool):

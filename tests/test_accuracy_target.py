@@ -12,6 +12,7 @@ tenth of the target would mean the calibration lost most of its purpose.
 
 import warnings
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,7 +20,8 @@ import pytest
 import reference as ref
 
 import formation_jax as fj
-from formation_jax import _accuracy, _propagate
+from formation_jax import _accuracy, _propagate, _validate
+from formation_jax._solver import DEFAULT_MAX_STEPS
 
 MM = 1e-6  # km
 SEPS = (0.1, 1.0, 10.0, 50.0, 50.0, 50.0)
@@ -119,18 +121,48 @@ def _small_case(n_orbits=3, n_times=7):
             np.linspace(0.0, n_orbits * period, n_times))
 
 
+def _calibration_programs():
+    return (len(_accuracy._PROBES), _accuracy._probe_tolerances._cache_size(),
+            _accuracy._fit._cache_size())
+
+
 def test_new_targets_and_tolerances_do_not_recompile():
     leader0, rel0, ts = _small_case()
     fj.propagate(leader0, rel0, ts, accuracy=1e-4)
-    sizes = (_accuracy._calibrate._cached._cache_size(),
-             _propagate._solve_nonlinear._cached._cache_size())
+    sizes = (_calibration_programs(), _propagate._solve_nonlinear._cached._cache_size())
     rtols = {float(fj.propagate(leader0, rel0, ts, accuracy=a).rtol)
              for a in (1e-3, 1e-5, 1e-6, 3e-7)}
     assert len(rtols) == 4
-    # Another formation size: the calibration is still the same program.
+    # Another formation size: the calibration is still the same programs.
     fj.propagate(leader0, jnp.concatenate([rel0, rel0 * 0.5]), ts, accuracy=1e-5)
-    assert _accuracy._calibrate._cached._cache_size() == sizes[0]
+    assert _calibration_programs() == sizes[0]
     assert _propagate._solve_nonlinear._cached._cache_size() == sizes[1] + 1
+
+
+def test_probes_run_side_by_side_choose_what_one_program_does():
+    """Concrete inputs: the three probe solves are separate calls, the tightest in a
+    worker thread. Their choice must be that of the calibration as one program (the
+    path of traced inputs), whose probes run in order within it: a probe put in the
+    wrong place, or a race between the threads, would move the fit far off."""
+    leader0, rel0, ts = _small_case()
+    args = (_propagate._solve_nonlinear, *(jnp.asarray(x) for x in (leader0, rel0, ts)),
+            fj.EARTH, None, DEFAULT_MAX_STEPS, None, None)
+    body = jax.tree.map(lambda x: jnp.asarray(x, args[2].dtype), fj.EARTH)
+    for accuracy in (1e-4, 1e-6):
+        threaded = [_accuracy.choose_tolerances(*args, accuracy) for _ in range(3)]
+        _, rel_cal, ts_cal = _accuracy._calibration_inputs(*args[1:5])
+        with _validate.in_graph_checks_off(True):
+            single = _accuracy._calibrate(
+                args[0], args[1], rel_cal, ts_cal, body, diffrax.Dopri8(), DEFAULT_MAX_STEPS,
+                None, None, jnp.asarray(accuracy))
+        for t in threaded:
+            assert float(t.rtol) == float(single.rtol)
+            # The two programs round differently; loose-tolerance solves amplify that
+            # to ~1e-3 of the predicted error, far below what a misplaced probe gives
+            # (a decade apart, a factor of ~8).
+            np.testing.assert_allclose(float(t.predicted_error), float(single.predicted_error),
+                                       rtol=1e-2)
+        assert len({float(t.predicted_error) for t in threaded}) == 1
 
 
 def test_main_solve_compiled_beside_the_calibration_is_the_one_called():
