@@ -174,6 +174,43 @@ def follower_derivative(
     return jnp.stack([dx, dy, dz, ddx, ddy, ddz])
 
 
+def position_jacobian(x, y, z, terms: LeaderTerms, body: Body):
+    """d(ddx, ddy, ddz)/d(x, y, z) of `follower_derivative` (undisturbed), s^-2: a 3 x 3
+    nested tuple, entry `[m][k]` the derivative of acceleration m along position k, each
+    shaped like the positions `x, y, z` (km, any shape).
+
+    With the follower's position from the Earth's centre rho_j = (r + x, y, z) (LVLH),
+    the Earth's polar axis e = (s_i s_theta, s_i c_theta, c_i) and Z_j = e . rho_j, the
+    follower's gravity terms eta_j^2 = mu/r_j^3 + k/r_j^5 - 5 k Z_j^2/r_j^7 and zeta_j =
+    2 k Z_j/r_j^5 have the gradients grad eta_j^2 = -A rho_j - B e and grad zeta_j =
+    C e - B rho_j (A = 3 mu/r_j^5 + 5 k/r_j^7 - 35 k Z_j^2/r_j^9, B = 10 k Z_j/r_j^7,
+    C = 2 k/r_j^5). The accelerations -rho_j eta_j^2 - e zeta_j + frame terms then give
+    A rho_j rho_j^T + B (rho_j e^T + e rho_j^T) - C e e^T - eta_j^2 I + F, F the frame's
+    part (its rate and acceleration, the same for every follower). Written out: three
+    jvps of the field cost ~5x more in `stm` (benchmarks/README.md); no difference of
+    nearly equal terms arises here, so the follower's own 1/r_j^n serve."""
+    r, mu, k = terms.r, body.mu, body.k_j2
+    w_x, w_z, a_x, a_z = terms.w_x, terms.w_z, terms.a_x, terms.a_z
+    e = (terms.sin_i * terms.sin_theta, terms.sin_i * terms.cos_theta, terms.cos_i)
+    p = (r + x, y, z)
+    inv2 = 1 / (p[0] ** 2 + p[1] ** 2 + p[2] ** 2)
+    inv3 = inv2 * jnp.sqrt(inv2)
+    inv5 = inv3 * inv2
+    inv7 = inv5 * inv2
+    z_j = e[0] * p[0] + e[1] * p[1] + e[2] * p[2]
+    eta_j2 = mu * inv3 + k * inv5 - 5 * k * z_j**2 * inv7
+    a = 3 * mu * inv5 + 5 * k * inv7 - 35 * k * z_j**2 * inv7 * inv2
+    b = 10 * k * z_j * inv7
+    c = 2 * k * inv5
+    frame = ((w_z**2, a_z, -w_x * w_z),
+             (-a_z, w_z**2 + w_x**2, a_x),
+             (-w_x * w_z, -a_x, w_x**2))
+    return tuple(tuple(
+        a * p[m] * p[n] + b * (p[m] * e[n] + e[m] * p[n]) - c * e[m] * e[n]
+        - (eta_j2 if m == n else 0.0) + frame[m][n]
+        for n in range(3)) for m in range(3))
+
+
 def follower_field(
     t, rel: Float[Array, "6"], args: tuple[Float[Array, "6"], Body]
 ) -> Float[Array, "6"]:

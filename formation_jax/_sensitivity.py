@@ -30,6 +30,7 @@ from ._dynamics import (
     disturbed_formation_field,
     formation_field,
     leader_terms,
+    position_jacobian,
 )
 from ._elements import leader_mean_motion
 from ._frames import check_leader
@@ -128,7 +129,7 @@ def _forward(leader0, rel0, ts, body, options):
     return traj.leader, traj.relative
 
 
-def _variational_field(field, velocity_via_coriolis_only=False):
+def _variational_field(field, undisturbed=False):
     """Vector field of (formation, follower columns, leader columns).
 
     The follower columns `(6, 6, N)` (column, component, follower) are tangents of the
@@ -136,9 +137,10 @@ def _variational_field(field, velocity_via_coriolis_only=False):
     the followers' equations with the leader held fixed. The leader columns, a
     `FormationState` of `(6, 6)` and `(6, 6, N)`, move the leader and, through it, every
     follower. Both obey the linearized equations, evaluated here with `jax.jvp` of the
-    formation's own field; with `velocity_via_coriolis_only` (true of the undisturbed
-    field, whose velocities enter the accelerations only through the frame's Coriolis
-    term) the follower columns take three jvps instead of six (`_follower_columns_rate`).
+    formation's own field. With `undisturbed` (`field` is `formation_field`) the follower
+    columns' rate is written out instead (`_follower_columns_rate`): there the
+    velocities enter the accelerations only through the frame's Coriolis term, and the
+    positions through a 3 x 3 Jacobian per follower of closed form.
 
     Why not forward-mode AD through the solver (`jax.jacfwd` of `propagate`): the same
     columns cost 25x the forward solve at N = 2,000 instead of ~13x, measured
@@ -160,9 +162,9 @@ def _variational_field(field, velocity_via_coriolis_only=False):
         def f_rel(rel):
             return f(FormationState(state.leader, rel)).relative
 
-        if velocity_via_coriolis_only:
-            d_rel = _follower_columns_rate(f_rel, state.relative, rel_cols,
-                                           leader_terms(state.leader, args))
+        if undisturbed:
+            d_rel = _follower_columns_rate(state.relative, rel_cols,
+                                           leader_terms(state.leader, args), args)
         else:
             d_rel = jax.vmap(lambda v: jax.jvp(f_rel, (state.relative,), (v,))[1])(rel_cols)
         d_lead = None
@@ -173,30 +175,22 @@ def _variational_field(field, velocity_via_coriolis_only=False):
     return vector_field
 
 
-def _follower_columns_rate(f_rel, rel, cols, terms):
-    """d/dt of the follower columns `cols` (6, 6, N) (column, component, follower) for the
-    followers' field `f_rel` of `rel` (6, N), when the velocities enter the accelerations
-    only through the Coriolis term -2 w x v of the LVLH frame, whose rate w = (w_x, 0,
-    w_z) is the leader's (`terms`): true of the undisturbed field, where the forces
-    depend on positions alone.
+def _follower_columns_rate(rel, cols, terms, body):
+    """d/dt of the follower columns `cols` (6, 6, N) (column, component, follower) of
+    the undisturbed followers `rel` (6, N), whose velocities enter the accelerations only
+    through the Coriolis term -2 w x v of the LVLH frame, whose rate w = (w_x, 0, w_z)
+    is the leader's (`terms`).
 
     The columns' rate is J cols with J = [[0, I], [G, C]]: the position rows are the
-    columns' velocity rows; G (3 x 3 per follower, d acceleration / d position) takes
-    three jvps, one per position axis, where a jvp per column takes six; and C = -2 [w]x
-    is the same for every follower. (Taking C with a jvp at one follower instead added a
-    field evaluation to every stage and ~4.5 s to the first `stm` call at N = 3.)"""
-    n, dtype = rel.shape[-1], rel.dtype
-
-    def acc(r):
-        return f_rel(r)[3:]
-
-    units = jnp.broadcast_to(jnp.eye(6, dtype=dtype)[:3, :, None], (3, 6, n))
-    g = jax.vmap(lambda v: jax.jvp(acc, (rel,), (v,))[1])(units)  # (axis k, accel m, N)
+    columns' velocity rows; G (3 x 3 per follower, d acceleration / d position) is
+    written out (`position_jacobian`), where it took three jvps of the field; and
+    C = -2 [w]x is the same for every follower."""
+    g = position_jacobian(rel[0], rel[1], rel[2], terms, body)  # [accel m][axis k], (N,)
     pos, (dx, dy, dz) = cols[:, :3], (cols[:, 3 + k] for k in range(3))
     coriolis = coriolis_acceleration(terms, dx, dy, dz)
     # Written as elementwise sums: einsum's batched dot over N ran 2x slower on CPU.
     d_vel = jnp.stack([
-        sum(g[k, m] * pos[:, k] for k in range(3)) + coriolis[m] for m in range(3)
+        sum(g[m][k] * pos[:, k] for k in range(3)) + coriolis[m] for m in range(3)
     ], axis=1)
     return jnp.concatenate([cols[:, 3:], d_vel], axis=1)
 
@@ -208,8 +202,8 @@ def _follower_columns_rate(f_rel, rel, cols, terms):
 # 256: 7.9-8.0x, 512: 7.9-8.3x, 1,024: 8.2x, 2,048: 9.0x; at 10,000 followers (medians
 # of 3) 128: 10.3x, 256: 8.8x, 512: 9.3x. With the leader's columns (13 copies of the
 # state) the chunks are a quarter of this, 64 followers, the fastest of 32/64/128 on
-# 2026-12-15. A chunk's steps are controlled on its own followers, so each still meets
-# the tolerance.
+# 2026-12-15. (These were measured with G from three jvps, before `position_jacobian`.)
+# A chunk's steps are controlled on its own followers, so each still meets the tolerance.
 _STM_CHUNK = 256
 
 
@@ -265,7 +259,7 @@ def _stm_solve(leader0, rel0, ts, body, options, wrt_leader):
     rel_cols = jnp.broadcast_to(eye[:, :, None], (6, 6, n))
     lead_cols = FormationState(eye, jnp.zeros((6, 6, n), dtype)) if wrt_leader else None
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_variational_field(field, velocity_via_coriolis_only=disturbance is None)),
+        diffrax.ODETerm(_variational_field(field, undisturbed=disturbance is None)),
         solver,
         t0=ts[0],
         t1=ts[-1],
@@ -316,8 +310,9 @@ def stm(
     One solve carries 6 tangent columns (12 with `wrt_leader`), whatever the number of
     followers. Followers are solved in chunks of 256 (64 with `wrt_leader`), one after
     another, each with its own steps (controlled on its followers), which keeps the
-    solve in cache: ~8x the forward solve's time at N = 2,000 without the leader's
-    columns (benchmarks/bench_gradients.py). `leader` is the first chunk's.
+    solve in cache: ~6x the forward solve's time at N = 2,000 and ~6.6x at 10,000
+    without the leader's columns, ~25x with them (benchmarks/bench_gradients.py, one
+    core). `leader` is the first chunk's.
 
     **Arguments:** as `propagate`: `leader0` `(6,)`, `rel0` `(N, 6)` or `(6,)`, `ts`
     `(T,)` s, `body`, `disturbance`, and the solver options. `wrt_leader=False` skips

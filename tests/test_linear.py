@@ -57,6 +57,29 @@ def test_system_matrix_is_jacobian_of_nonlinear_field(name, nu):
     np.testing.assert_allclose(rest, rest.T, rtol=0, atol=1e-12 * np.abs(a2).max())
 
 
+@pytest.mark.parametrize("name", list(ORBITS))
+def test_position_jacobian_is_that_of_the_nonlinear_field(name):
+    """`stm`'s closed-form d acceleration / d position, at followers from 10 m to
+    500 km (where the nonlinear terms are large), against jacfwd of the field."""
+    from formation_jax._dynamics import position_jacobian
+
+    rng = np.random.default_rng(3)
+    for nu in (0.2, 2.0, 4.0):
+        leader = leader_at(*ORBITS[name], nu=nu)
+        terms = fj.leader_terms(leader, fj.EARTH)
+        for sep in (1e-2, 1.0, 50.0, 500.0):
+            rel = np.concatenate([rng.normal(size=3), rng.normal(size=3) * 1e-3])
+            rel[:3] *= sep / np.linalg.norm(rel[:3])
+            jac = np.asarray(jax.jacfwd(
+                fj.follower_field, argnums=1)(0.0, jnp.asarray(rel), (leader, fj.EARTH)))
+            g = np.array(position_jacobian(*rel[:3], terms, fj.EARTH), dtype=float)
+            expected = jac[3:, :3]
+            # Entrywise, floor far below the smallest J2 entry (as above).
+            floor = 1e-16 * np.abs(expected).max()
+            assert np.all(np.abs(g - expected) <= 1e-11 * np.abs(expected) + floor), (
+                sep, nu, np.abs(g - expected).max())
+
+
 def hcw_plain(rel0, n, t):
     """The Clohessy-Wiltshire solution, written out."""
     x0, y0, z0, u0, v0, w0 = rel0
