@@ -244,8 +244,8 @@ def _calibrate_concrete(solve, leader0, rel_cal, ts, body, solver, max_steps, dt
     Each probe is a small program (a few followers, fixed costs per step), and XLA runs
     one program on one core whatever the number of CPU devices; two programs called from
     two Python threads do run side by side. So the tightest probe, the longest, runs in
-    a worker thread while this one runs the other two (N = 2,000 LEO: 11.1 against
-    16.5 ms, benchmarks/README.md). The worker calls the compiled executable, never the
+    a worker thread while this one runs the other two (N = 2,000 LEO: 12.3-13.8 against
+    17.6-20.0 ms in turn, benchmarks/README.md). The worker calls the compiled executable, never the
     jitted function: a trace there would miss this thread's JAX context (e.g. an
     `enable_x64` block) and equinox's check mode set by `in_graph_checks_off`."""
     rtols = _probe_tolerances(leader0, rel_cal, ts, accuracy, body)
@@ -344,11 +344,13 @@ _COMPILED = set()
 
 
 def _signature(jitted, args):
-    """What jit's cache distinguishes, roughly: the tree, the arrays' shapes and dtypes,
-    the other leaves (static, hence hashable); None if a leaf is not hashable."""
+    """What jit's cache distinguishes, roughly: the tree, the arrays' shapes, dtypes and
+    shardings (a compiled executable is bound to its devices), the other leaves (static,
+    hence hashable); None if a leaf is not hashable."""
     leaves, treedef = jax.tree_util.tree_flatten(args)
     key = (id(jitted), treedef, tuple(
-        (x.shape, x.dtype, getattr(x, "weak_type", False)) if eqx.is_array(x) else x
+        (x.shape, x.dtype, getattr(x, "weak_type", False), getattr(x, "sharding", None))
+        if eqx.is_array(x) else x
         for x in leaves))
     try:
         hash(key)

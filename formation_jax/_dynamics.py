@@ -186,9 +186,10 @@ def position_jacobian(x, y, z, terms: LeaderTerms, body: Body):
     C e - B rho_j (A = 3 mu/r_j^5 + 5 k/r_j^7 - 35 k Z_j^2/r_j^9, B = 10 k Z_j/r_j^7,
     C = 2 k/r_j^5). The accelerations -rho_j eta_j^2 - e zeta_j + frame terms then give
     A rho_j rho_j^T + B (rho_j e^T + e rho_j^T) - C e e^T - eta_j^2 I + F, F the frame's
-    part (its rate and acceleration, the same for every follower). Written out: three
-    jvps of the field cost ~5x more in `stm` (benchmarks/README.md); no difference of
-    nearly equal terms arises here, so the follower's own 1/r_j^n serve."""
+    part (its rate and acceleration, the same for every follower). Used by `stm`, where
+    three jvps of the field computed it before: 7.1x the forward's time at N = 2,000
+    then, 6.0x now (benchmarks/README.md). No difference of nearly equal terms arises
+    here, so the follower's own 1/r_j^n serve."""
     r, mu, k = terms.r, body.mu, body.k_j2
     w_x, w_z, a_x, a_z = terms.w_x, terms.w_z, terms.a_x, terms.a_z
     e = (terms.sin_i * terms.sin_theta, terms.sin_i * terms.cos_theta, terms.cos_i)

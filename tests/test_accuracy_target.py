@@ -165,6 +165,19 @@ def test_probes_run_side_by_side_choose_what_one_program_does():
         assert len({float(t.predicted_error) for t in threaded}) == 1
 
 
+def test_calibration_of_inputs_on_another_device():
+    """The probes' executables are per device: inputs committed to the second CPU
+    device after a call on the first must not reach the first's executable."""
+    leader0, rel0, ts = _small_case()
+    first = fj.propagate(leader0, rel0, ts)
+    second_device = jax.devices()[1]
+    moved = fj.propagate(*(jax.device_put(jnp.asarray(x), second_device)
+                           for x in (leader0, rel0, ts)))
+    assert moved.relative.sharding.device_set == {second_device}
+    assert float(moved.rtol) == float(first.rtol)
+    np.testing.assert_allclose(moved.relative, first.relative, rtol=0, atol=1e-12)
+
+
 def test_main_solve_compiled_beside_the_calibration_is_the_one_called():
     """The main solve is compiled in a thread while the calibration runs; the call that
     follows must use that executable, not compile its own."""
