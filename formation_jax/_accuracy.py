@@ -273,11 +273,12 @@ def choose_tolerances(solve, leader0, rel, ts, body, solver, max_steps, dt0, dis
 
     The calibration is traced without equinox's in-graph checks, whatever its inputs:
     they are the caller's, checked by it or by its main solve, and a failed calibration
-    solve only falls back to the tightest probe. It is then one compiled program for
-    eager calls and for those under an eager `jax.grad` or `jax.jvp`, whose cut inputs
-    reach it as concrete values (the README's quick start compiled it a second time for
-    its `jax.grad`, ~2 s). Under `jax.jacfwd` (a vmap) it is still compiled again: JAX
-    keys its cache on the vmap's axis too."""
+    solve only falls back to the tightest probe. Concrete inputs take
+    `_calibrate_concrete`, whose probe executable is compiled once per signature: eager
+    calls, and those under an eager `jax.grad` or `jax.jvp`, whose cut inputs reach it as
+    concrete values (the README's quick start once compiled the calibration a second
+    time for its `jax.grad`, ~2 s). Traced inputs (a user's `jit`, `vmap`, or
+    `jax.jacfwd`, a vmap) take `_calibrate`, the same probes in one program."""
     stop = functools.partial(jax.tree.map, lambda x: jax.lax.stop_gradient(x)
                              if isinstance(x, jax.core.Tracer) else x)
     leader0, rel, ts, body = stop((leader0, rel, ts, body))
