@@ -189,7 +189,8 @@ def position_jacobian(x, y, z, terms: LeaderTerms, body: Body):
     part (its rate and acceleration, the same for every follower). Used by `stm`, where
     three jvps of the field computed it before: 7.1x the forward's time at N = 2,000
     then, 6.0x now (benchmarks/README.md). No difference of nearly equal terms arises
-    here, so the follower's own 1/r_j^n serve."""
+    here, so the follower's own 1/r_j^n serve. At x = y = z = 0 it is the linear model's
+    A2 (`system_matrix`, written there in physics.md's scalar form)."""
     r, mu, k = terms.r, body.mu, body.k_j2
     w_x, w_z, a_x, a_z = terms.w_x, terms.w_z, terms.a_x, terms.a_z
     e = (terms.sin_i * terms.sin_theta, terms.sin_i * terms.cos_theta, terms.cos_i)

@@ -78,6 +78,10 @@ def test_position_jacobian_is_that_of_the_nonlinear_field(name):
             floor = 1e-16 * np.abs(expected).max()
             assert np.all(np.abs(g - expected) <= 1e-11 * np.abs(expected) + floor), (
                 sep, nu, np.abs(g - expected).max())
+        # At the leader, the linear model's A2 (written in physics.md's scalar form).
+        a2 = np.asarray(system_matrix(leader, fj.EARTH))[3:, :3]
+        g0 = np.array(position_jacobian(0.0, 0.0, 0.0, terms, fj.EARTH), dtype=float)
+        np.testing.assert_allclose(g0, a2, rtol=1e-12, atol=1e-16 * np.abs(a2).max())
 
 
 def hcw_plain(rel0, n, t):
