@@ -147,11 +147,10 @@ def _variational_field(field, undisturbed=False):
     (~6x now), measured (benchmarks/bench_gradients.py); a single tangent alone cost
     10x, because XLA:CPU fuses the primal stages into each tangent kernel and recomputes
     them there, while this field is one primal evaluation per stage like the forward's.
-    Since an explicit
-    Runge-Kutta step of the variational system is the derivative of the same step of
-    the formation, and the steps are the forward's (controlled on the formation alone,
-    step sizes not differentiated, as in diffrax), the matrices are still the exact
-    derivatives of the discrete solution, to rounding.
+    Since an explicit Runge-Kutta step of the variational system is the derivative of
+    the same step of the formation, and the steps are the forward's (controlled on the
+    formation alone, step sizes not differentiated, as in diffrax), the matrices are
+    still the exact derivatives of the discrete solution, to rounding.
     """
 
     def vector_field(t, y, args):
