@@ -244,10 +244,11 @@ def _calibrate_concrete(solve, leader0, rel_cal, ts, body, solver, max_steps, dt
     Each probe is a small program (a few followers, fixed costs per step), and XLA runs
     one program on one core whatever the number of CPU devices; two programs called from
     two Python threads do run side by side. So the tightest probe, the longest, runs in
-    a worker thread while this one runs the other two (N = 2,000 LEO: 12.3-13.8 against
-    17.6-20.0 ms in turn, benchmarks/README.md). The worker calls the compiled executable, never the
-    jitted function: a trace there would miss this thread's JAX context (e.g. an
-    `enable_x64` block) and equinox's check mode set by `in_graph_checks_off`."""
+    a worker thread while this one runs the other two (N = 2,000 LEO: 12.3-13.8 ms,
+    against 17.6-20.0 ms in turn; benchmarks/README.md). The worker calls the compiled
+    executable, never the jitted function: a trace there would miss this thread's JAX
+    context (e.g. an `enable_x64` block) and equinox's check mode set by
+    `in_graph_checks_off`."""
     rtols = _probe_tolerances(leader0, rel_cal, ts, accuracy, body)
     args = (solve, leader0, rel_cal, ts, body, solver, max_steps, dt0, disturbance)
     key = _signature(_probe, (*args, rtols[0]))
