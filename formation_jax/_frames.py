@@ -71,6 +71,15 @@ def leader_from_eci(
     """
     del body
     r, v = check_eci_state(r, v)
+    return _leader_from_eci(r, v)
+
+
+# The conversions' arithmetic runs as one compiled program each, after the checks: run
+# op by op, `relative_from_eci` took ~9 ms a call (77 ms with a disturbance, whose frame
+# rate is a vmap) and its first call ~0.7 s (2.6 s), compiling each operation on its
+# own; as one program, 0.9 ms and 0.36 s (0.57 s) (benchmarks/README.md, 2026-12-24).
+@jax.jit
+def _leader_from_eci(r, v):
     rn = jnp.linalg.norm(r, axis=-1)
     raan, inc, theta, h = _orbit_angles(r, v)
     vx = jnp.sum(r * v, -1) / rn
@@ -158,6 +167,11 @@ def eci_from_leader(
     del body
     leader = jnp.asarray(leader)
     check_last_axis(leader, 6, "leader")
+    return _eci_from_leader(leader)
+
+
+@jax.jit
+def _eci_from_leader(leader):
     r, vx, h, raan, inc, theta = jnp.moveaxis(leader, -1, 0)
     c = lvlh_to_eci_matrix(raan, inc, theta)
     zero = jnp.zeros_like(r)

@@ -5,6 +5,7 @@ C^T (v_f - v_l) = rho' + w x rho, with w = (w_x, 0, w_z) the frame's angular vel
 whose w_x comes from J2 (the out-of-plane acceleration of the leader).
 """
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
@@ -12,7 +13,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._body import EARTH, Body
 from ._disturbance import as_formation_disturbance
 from ._dynamics import _leader_kinematics
-from ._frames import check_eci_state, eci_from_leader, leader_from_eci, lvlh_to_eci_matrix
+from ._frames import _eci_from_leader, _leader_from_eci, check_eci_state, lvlh_to_eci_matrix
 from ._validate import check_last_axis, require_finite
 
 
@@ -79,7 +80,19 @@ def relative_from_eci(
     v_f = require_finite(v_f, "v_follower")
     # Checked here so that the messages name these arguments, not leader_from_eci's.
     r_l, v_l = check_eci_state(r_leader, v_leader, "r_leader", "v_leader")
-    leader = leader_from_eci(r_l, v_l, body)
+    return _relative_from_eci(r_l, v_l, r_f, v_f, _numeric(body), jnp.asarray(t), disturbance)
+
+
+def _numeric(body: Body) -> Body:
+    """`body` with its constants as arrays, so that the compiled conversions take them
+    as arguments: as Python floats they would be static, and each new value a new
+    compilation."""
+    return jax.tree.map(jnp.asarray, body)
+
+
+@eqx.filter_jit  # one program (see _frames._leader_from_eci); the disturbance is a pytree
+def _relative_from_eci(r_l, v_l, r_f, v_f, body, t, disturbance):
+    leader = _leader_from_eci(r_l, v_l)
     c = lvlh_to_eci_matrix(leader[..., 3], leader[..., 4], leader[..., 5])
     w_x, w_z = lvlh_angular_velocity(leader, body, t=t, disturbance=disturbance)
     rho = jnp.einsum("...ji,...j->...i", c, r_f - r_l)
@@ -106,7 +119,12 @@ def eci_from_relative(
     check_last_axis(rel, 6, "rel")
     leader = require_finite(leader, "leader")
     rel = require_finite(rel, "rel")
-    r_l, v_l = eci_from_leader(leader, body)
+    return _eci_from_relative(leader, rel, _numeric(body), jnp.asarray(t), disturbance)
+
+
+@eqx.filter_jit
+def _eci_from_relative(leader, rel, body, t, disturbance):
+    r_l, v_l = _eci_from_leader(leader)
     c = lvlh_to_eci_matrix(leader[..., 3], leader[..., 4], leader[..., 5])
     w_x, w_z = lvlh_angular_velocity(leader, body, t=t, disturbance=disturbance)
     rho, drho = rel[..., :3], rel[..., 3:]

@@ -214,3 +214,26 @@ def test_broadcasting_over_leading_axes():
             assert np.array_equal(np.asarray(one_v), np.asarray(vf2[t, k]))
     w_x, w_z = fj.lvlh_angular_velocity(leader)
     assert w_x.shape == w_z.shape == shape
+
+
+def test_new_constants_and_times_reuse_the_compiled_conversions():
+    # The conversions run as compiled programs; the body's constants and the time are
+    # their arguments, so that a sweep over J2 (or over epochs) compiles nothing new,
+    # and the constants still reach the arithmetic (w_x scales with J2).
+    from formation_jax import _relative
+
+    r_l, v_l = ref.kepler_to_eci(RE + 700.0, 0.01, 1.0, 0.3, 0.5, 0.1)
+    r_f, v_f = r_l + np.array([1.0, -2.0, 0.5]), v_l + np.array([1e-3, 2e-3, -1e-3])
+    programs = [_relative._relative_from_eci, _relative._eci_from_relative]
+    fj.eci_from_relative(fj.leader_from_eci(r_l, v_l), fj.relative_from_eci(r_l, v_l, r_f, v_f))
+    sizes = [p._cached._cache_size() for p in programs]
+    for j2, t in ((0.0, 10.0), (3 * ref.J2, 250.0)):
+        body = fj.Body(ref.MU, RE, j2)
+        rel = np.asarray(fj.relative_from_eci(r_l, v_l, r_f, v_f, body, t=t))
+        want = ref.relative_lvlh(r_l, v_l, r_f, v_f, j2=j2)
+        assert np.abs(rel[:3] - want[:3]).max() < 1e-12
+        assert np.abs(rel[3:] - want[3:]).max() < 1e-15
+        r_back, v_back = fj.eci_from_relative(fj.leader_from_eci(r_l, v_l, body), rel, body, t=t)
+        _close(r_back, r_f, 1e-12)
+        _close(v_back, v_f, 1e-12)
+    assert [p._cached._cache_size() for p in programs] == sizes

@@ -1,0 +1,124 @@
+"""The frame conversions as compiled programs, against the previous release's op-by-op ones.
+
+`relative_from_eci`, `eci_from_relative`, `leader_from_eci` and `eci_from_leader` check
+their inputs, then run their arithmetic as one jitted program each. Before, each
+operation was dispatched (and, on its first use for a shape, compiled) on its own. The
+comparison runs this script on two checkouts in the same run: this one and `--baseline`,
+a checkout of the earlier code (a git worktree), each in fresh processes:
+
+- first calls: one fresh process per function and checkout;
+- warm calls: one process per checkout, median of `--repeats` calls of each function.
+
+    git worktree add /tmp/prev 158738e
+    python benchmarks/bench_conversions.py --baseline /tmp/prev
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+import formation_jax as fj  # noqa: E402
+
+N = 8
+
+
+def _kepler_to_eci(a, e, i, raan, argp, nu, mu=398600.4418):
+    """ECI state from elements in plain numpy (the inputs are not made with the library,
+    so that a first call really is the first of its program)."""
+    p = a * (1 - e**2)
+    r_pf = p / (1 + e * np.cos(nu)) * np.array([np.cos(nu), np.sin(nu), 0.0])
+    v_pf = np.sqrt(mu / p) * np.array([-np.sin(nu), e + np.cos(nu), 0.0])
+
+    def rot3(x):
+        return np.array([[np.cos(x), -np.sin(x), 0], [np.sin(x), np.cos(x), 0], [0, 0, 1]])
+
+    q = rot3(raan) @ np.array([[1, 0, 0], [0, np.cos(i), -np.sin(i)],
+                               [0, np.sin(i), np.cos(i)]]) @ rot3(argp)
+    return q @ r_pf, q @ v_pf
+
+
+def cases():
+    """(name, thunk) for each conversion, on one leader and N followers."""
+    elements = (float(fj.EARTH.radius) + 700.0, 1e-3, np.radians(45.0), 0.3, 0.5, 0.1)
+    r_l, v_l = _kepler_to_eci(*elements)
+    h = np.linalg.norm(np.cross(r_l, v_l))
+    # (r, vx, h, raan, inc, theta), theta = argp + nu.
+    leader0 = np.array([np.linalg.norm(r_l), r_l @ v_l / np.linalg.norm(r_l), h,
+                        elements[3], elements[2], elements[4] + elements[5]])
+    rng = np.random.default_rng(0)
+    rel = rng.normal(size=(N, 6)) * np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3])
+    d = rng.normal(size=(N, 3))
+    r_f, v_f = r_l + d, v_l + 1e-3 * d
+    zonal = fj.ZonalHarmonics()
+    return {
+        "eci_from_leader": lambda: fj.eci_from_leader(leader0),
+        "leader_from_eci": lambda: fj.leader_from_eci(r_l, v_l),
+        "eci_from_relative": lambda: fj.eci_from_relative(leader0, rel),
+        "relative_from_eci": lambda: fj.relative_from_eci(r_l, v_l, r_f, v_f),
+        "relative_from_eci, zonal": lambda: fj.relative_from_eci(r_l, v_l, r_f, v_f,
+                                                                 disturbance=zonal),
+    }
+
+
+def timed(thunk):
+    t = time.perf_counter()
+    jax.block_until_ready(thunk())
+    return time.perf_counter() - t
+
+
+def _run(tree, code):
+    """stdout of `code` in a fresh process importing formation_jax from `tree`."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([tree, os.path.dirname(__file__)]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env, cwd=os.path.dirname(__file__))
+    return out.stdout
+
+
+def first_call(tree, name):
+    """Seconds of the first call of conversion `name` in a fresh process."""
+    return float(_run(tree, f"import bench_conversions as b; "
+                            f"print(b.timed(b.cases()[{name!r}]))").split()[-1])
+
+
+def warm_calls(tree, repeats):
+    """{name: median seconds of a warm call} in one fresh process."""
+    code = ("import json, statistics, bench_conversions as b\n"
+            "out = {}\n"
+            "for name, c in b.cases().items():\n"
+            "    b.timed(c)\n"
+            f"    out[name] = statistics.median(b.timed(c) for _ in range({repeats}))\n"
+            "print(json.dumps(out))")
+    return json.loads(_run(tree, code).splitlines()[-1])
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--baseline", required=True, help="checkout of the earlier code")
+    p.add_argument("--repeats", type=int, default=50)
+    args = p.parse_args()
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    trees = {"baseline": os.path.abspath(args.baseline), "this": here}
+    print(f"{N} followers, float64, CPU; baseline {trees['baseline']}; "
+          f"warm: median of {args.repeats}")
+    print(f"{'':26s} {'baseline':>10s} {'this':>10s} {'ratio':>7s}")
+    warm = {k: warm_calls(t, args.repeats) for k, t in trees.items()}
+    for name in cases():
+        old, new = warm["baseline"][name], warm["this"][name]
+        print(f"{name:26s} {old * 1e3:8.2f} ms {new * 1e3:8.2f} ms {old / new:6.1f}x  (warm)")
+    for name in cases():
+        old, new = (first_call(trees[k], name) for k in ("baseline", "this"))
+        print(f"{name:26s} {old * 1e3:8.0f} ms {new * 1e3:8.0f} ms {old / new:6.1f}x  "
+              "(first call, fresh process)")
+
+
+if __name__ == "__main__":
+    main()
