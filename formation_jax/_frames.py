@@ -74,10 +74,11 @@ def leader_from_eci(
     return _leader_from_eci(r, v)
 
 
-# The conversions' arithmetic runs as one compiled program each, after the checks: run
-# op by op, `relative_from_eci` took ~9 ms a call (77 ms with a disturbance, whose frame
-# rate is a vmap) and its first call ~0.7 s (2.6 s), compiling each operation on its
-# own; as one program, 0.9 ms and 0.36 s (0.57 s) (benchmarks/README.md, 2026-12-24).
+# The conversions' arithmetic runs as one compiled program each, after the checks. Run
+# op by op, each operation compiled on its own at its first use: `relative_from_eci` of
+# 8 followers took 13.5 ms a warm call (120 ms with J3-J6, whose frame rate is a vmap)
+# and 2.5 s a first call (5.3 s); as one program 1.4 ms and 0.54 s (1.1 s)
+# (benchmarks/bench_conversions.py, 2026-12-24).
 @jax.jit
 def _leader_from_eci(r, v):
     rn = jnp.linalg.norm(r, axis=-1)
