@@ -1,8 +1,10 @@
-"""The frame conversions as compiled programs, against the previous release's op-by-op ones.
+"""The conversions as compiled programs, against the earlier op-by-op ones.
 
-`relative_from_eci`, `eci_from_relative`, `leader_from_eci` and `eci_from_leader` check
-their inputs, then run their arithmetic as one jitted program each. Before, each
-operation was dispatched (and, on its first use for a shape, compiled) on its own. The
+The frame and element conversions (`relative_from_eci`, `eci_from_relative`,
+`leader_from_eci`, `eci_from_leader`, `leader_from_elements`, `elements_to_eci`,
+`eci_to_elements`, `leader_elements`, `leader_mean_motion`) check their inputs on the
+host, then run their arithmetic as one jitted program each. Before, each operation was
+dispatched (and, on its first use for a shape, compiled) on its own. The
 comparison runs this script on two checkouts in the same run: this one and `--baseline`,
 a checkout of the earlier code (a git worktree), each in fresh processes:
 
@@ -60,6 +62,11 @@ def cases():
     r_f, v_f = r_l + d, v_l + 1e-3 * d
     zonal = fj.ZonalHarmonics()
     return {
+        "leader_from_elements": lambda: fj.leader_from_elements(*elements),
+        "elements_to_eci": lambda: fj.elements_to_eci(*elements),
+        "eci_to_elements": lambda: fj.eci_to_elements(r_l, v_l),
+        "leader_elements": lambda: fj.leader_elements(leader0),
+        "leader_mean_motion": lambda: fj.leader_mean_motion(leader0),
         "eci_from_leader": lambda: fj.eci_from_leader(leader0),
         "leader_from_eci": lambda: fj.leader_from_eci(r_l, v_l),
         "eci_from_relative": lambda: fj.eci_from_relative(leader0, rel),

@@ -1,11 +1,13 @@
 """Osculating classical orbital elements <-> ECI state, and the leader state from elements."""
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
 from ._frames import _orbit_angles, _traced, check_eci_state, lvlh_to_eci_matrix
-from ._validate import check_last_axis, require, require_finite
+from ._validate import array_namespace, check_last_axis, host_values, require, require_finite
 
 
 def _wrap(angle):
@@ -16,9 +18,16 @@ def _check_elements(a, e, inc, body):
     a = require_finite(a, "semi-major axis a")
     e = require_finite(e, "eccentricity e")
     inc = require_finite(inc, "inclination")
-    e = require(e, (e < 0) | (e >= 1), "eccentricity e must satisfy 0 <= e < 1", shown=e)
-    a = require(a, a <= 0, "semi-major axis a must be > 0 km", shown=a)
-    rp = a * (1 - e)
+    # Concrete values are compared on the host: as jax operations, each comparison was
+    # dispatched, and compiled at its first use, on its own. Traced ones go on through
+    # each check's output, so that the checks still fire in this order.
+    host = array_namespace(a, e, body.radius) is np
+    e_ = host_values(e) if host else e
+    e = require(e, (e_ < 0) | (e_ >= 1), "eccentricity e must satisfy 0 <= e < 1", shown=e_)
+    e_ = e_ if host else e
+    a_ = host_values(a) if host else a
+    a = require(a, a_ <= 0, "semi-major axis a must be > 0 km", shown=a_)
+    rp = a_ * (1 - e_) if host else a * (1 - e)
     radius_txt = "" if _traced(body.radius) else f" {float(body.radius)} km"
     a = require(
         a,
@@ -71,6 +80,14 @@ def elements_to_eci(
     )
     a, e, i = _check_elements(a, e, i, body)
     raan, argp, nu = _check_angles(raan, argp, nu)
+    return _elements_to_eci(a, e, i, raan, argp, nu, body)
+
+
+# As for the frame conversions (see _frames._leader_from_eci): the arithmetic after the
+# checks as one compiled program; `body` is an argument (its constants traced, so a new
+# value compiles nothing).
+@jax.jit
+def _elements_to_eci(a, e, i, raan, argp, nu, body):
     r, v_r, v_t = _elements_to_plane(a, e, nu, body.mu)
     c = lvlh_to_eci_matrix(raan, i, argp + nu)
     # Radial and along-track unit vectors are the first two LVLH columns.
@@ -93,6 +110,11 @@ def eci_to_elements(
     orbit plane.
     """
     r, v = check_eci_state(r, v)
+    return _eci_to_elements(r, v, body)
+
+
+@jax.jit
+def _eci_to_elements(r, v, body):
     mu = body.mu
     rn = jnp.linalg.norm(r, axis=-1)
     raan, inc, u, h = _orbit_angles(r, v)
@@ -124,13 +146,25 @@ def leader_from_elements(
     )
     a, e, i = _check_elements(a, e, i, body)
     raan, argp, nu = _check_angles(raan, argp, nu)
+    return _leader_from_elements(a, e, i, raan, argp, nu, body)
+
+
+@jax.jit
+def _leader_from_elements(a, e, i, raan, argp, nu, body):
     r, v_r, v_t = _elements_to_plane(a, e, nu, body.mu)
     return jnp.stack([r, v_r, r * v_t, raan, i, argp + nu], axis=-1)
 
 
 def leader_mean_motion(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
     """Mean motion sqrt(mu / a^3), rad/s, of the osculating orbit of a leader state."""
-    a = leader_elements(leader, body)[0]
+    leader = jnp.asarray(leader)
+    check_last_axis(leader, 6, "leader")
+    return _mean_motion(leader, body)
+
+
+@jax.jit
+def _mean_motion(leader, body):
+    a = _leader_elements(leader, body)[0]
     return jnp.sqrt(body.mu / a**3)
 
 
@@ -138,6 +172,11 @@ def leader_elements(leader: Float[ArrayLike, "*batch 6"], body: Body = EARTH):
     """Osculating (a, e, i, raan, argp, nu) of a leader state, each `(*batch)`."""
     leader = jnp.asarray(leader)
     check_last_axis(leader, 6, "leader")
+    return _leader_elements(leader, body)
+
+
+@jax.jit
+def _leader_elements(leader, body):
     r, vx, h, raan, inc, theta = jnp.moveaxis(leader, -1, 0)
     e_cos, e_sin, a = orbit_shape(r, vx, h, body.mu)
     e = jnp.hypot(e_cos, e_sin)

@@ -76,9 +76,9 @@ def leader_from_eci(
 
 # The conversions' arithmetic runs as one compiled program each, after the checks. Run
 # op by op, each operation compiled on its own at its first use: `relative_from_eci` of
-# 8 followers took 13.5 ms a warm call (120 ms with J3-J6, whose frame rate is a vmap)
-# and 2.5 s a first call (5.3 s); as one program 1.4 ms and 0.54 s (1.1 s)
-# (benchmarks/bench_conversions.py, 2026-12-24).
+# 8 followers took 13.5-18.4 ms a warm call (90-120 ms with J3-J6, whose frame rate is
+# a vmap) and ~2.5 s a first call (5.3-5.9 s); as one program 1.4-2.2 ms and 0.54-0.82 s
+# (1.1-1.3 s) (two runs of benchmarks/bench_conversions.py, 2026-12-24).
 @jax.jit
 def _leader_from_eci(r, v):
     rn = jnp.linalg.norm(r, axis=-1)
