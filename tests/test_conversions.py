@@ -231,8 +231,10 @@ def test_new_constants_and_times_reuse_the_compiled_conversions():
         body = fj.Body(ref.MU, RE, j2)
         rel = np.asarray(fj.relative_from_eci(r_l, v_l, r_f, v_f, body, t=t))
         want = ref.relative_lvlh(r_l, v_l, r_f, v_f, j2=j2)
+        # Round-off bounds as in test_relative_from_eci_matches_reference; going from 0 to
+        # 3 J2 moves the velocities by 4.7e-6 km/s here, far above them.
         assert np.abs(rel[:3] - want[:3]).max() < 1e-12
-        assert np.abs(rel[3:] - want[3:]).max() < 1e-15
+        assert np.abs(rel[3:] - want[3:]).max() < 1e-11 * 1e-3 + 1e-15 * np.linalg.norm(v_l)
         r_back, v_back = fj.eci_from_relative(fj.leader_from_eci(r_l, v_l, body), rel, body, t=t)
         _close(r_back, r_f, 1e-12)
         _close(v_back, v_f, 1e-12)
