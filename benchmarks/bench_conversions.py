@@ -30,28 +30,18 @@ import numpy as np  # noqa: E402
 
 import formation_jax as fj  # noqa: E402
 
+# The inputs come from the tests' plain-numpy reference, not from the library, so that a
+# first call really is the first of its program.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+import reference as ref  # noqa: E402
+
 N = 8
-
-
-def _kepler_to_eci(a, e, i, raan, argp, nu, mu=398600.4418):
-    """ECI state from elements in plain numpy (the inputs are not made with the library,
-    so that a first call really is the first of its program)."""
-    p = a * (1 - e**2)
-    r_pf = p / (1 + e * np.cos(nu)) * np.array([np.cos(nu), np.sin(nu), 0.0])
-    v_pf = np.sqrt(mu / p) * np.array([-np.sin(nu), e + np.cos(nu), 0.0])
-
-    def rot3(x):
-        return np.array([[np.cos(x), -np.sin(x), 0], [np.sin(x), np.cos(x), 0], [0, 0, 1]])
-
-    q = rot3(raan) @ np.array([[1, 0, 0], [0, np.cos(i), -np.sin(i)],
-                               [0, np.sin(i), np.cos(i)]]) @ rot3(argp)
-    return q @ r_pf, q @ v_pf
 
 
 def cases():
     """(name, thunk) for each conversion, on one leader and N followers."""
-    elements = (float(fj.EARTH.radius) + 700.0, 1e-3, np.radians(45.0), 0.3, 0.5, 0.1)
-    r_l, v_l = _kepler_to_eci(*elements)
+    elements = (ref.RE + 700.0, 1e-3, np.radians(45.0), 0.3, 0.5, 0.1)
+    r_l, v_l = ref.kepler_to_eci(*elements)
     h = np.linalg.norm(np.cross(r_l, v_l))
     # (r, vx, h, raan, inc, theta), theta = argp + nu.
     leader0 = np.array([np.linalg.norm(r_l), r_l @ v_l / np.linalg.norm(r_l), h,

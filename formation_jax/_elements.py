@@ -85,7 +85,9 @@ def elements_to_eci(
 
 # As for the frame conversions (see _frames._leader_from_eci): the arithmetic after the
 # checks as one compiled program; `body` is an argument (its constants traced, so a new
-# value compiles nothing).
+# value compiles nothing). Plain `jax.jit`, which traces every leaf, Python floats
+# included: these take no disturbance, whose non-array leaves need the frame
+# conversions' `eqx.filter_jit` (and there `_relative._numeric` for the body).
 @jax.jit
 def _elements_to_eci(a, e, i, raan, argp, nu, body):
     r, v_r, v_t = _elements_to_plane(a, e, nu, body.mu)

@@ -239,3 +239,35 @@ def test_new_constants_and_times_reuse_the_compiled_conversions():
         _close(r_back, r_f, 1e-12)
         _close(v_back, v_f, 1e-12)
     assert [p._cached._cache_size() for p in programs] == sizes
+
+
+def test_new_constants_reuse_the_compiled_element_conversions():
+    # As above for the element conversions: a new mu reaches the arithmetic (checked
+    # against the perifocal-frame reference at that mu) and compiles nothing new.
+    from formation_jax import _elements
+
+    el = (RE + 900.0, 0.05, 1.2, 0.4, -0.7, 2.0)
+    programs = [_elements._elements_to_eci, _elements._eci_to_elements,
+                _elements._leader_from_elements, _elements._leader_elements,
+                _elements._mean_motion]
+
+    def convert(body):
+        r, v = fj.elements_to_eci(*el, body)
+        leader = fj.leader_from_elements(*el, body)
+        return (r, v, fj.eci_to_elements(r, v, body), leader,
+                fj.leader_elements(leader, body), fj.leader_mean_motion(leader, body))
+
+    convert(fj.EARTH)
+    sizes = [p._cache_size() for p in programs]
+    for mu in (0.5 * ref.MU, 2.0 * ref.MU):
+        r, v, back, leader, from_leader, n = convert(fj.Body(mu, RE, ref.J2))
+        r_want, v_want = ref.kepler_to_eci(*el, mu=mu)
+        _close(r, r_want, 1e-13)
+        _close(v, v_want, 1e-13)
+        h_want = np.linalg.norm(np.cross(r_want, v_want))
+        assert abs(float(leader[2]) - h_want) <= 1e-13 * h_want
+        for got in (back, from_leader):
+            np.testing.assert_allclose(got[:2], el[:2], rtol=1e-12)
+            np.testing.assert_allclose(np.asarray(got[2:]), el[2:], rtol=0, atol=1e-11)
+        assert abs(float(n) - np.sqrt(mu / el[0] ** 3)) <= 1e-13 * float(n)
+    assert [p._cache_size() for p in programs] == sizes
