@@ -497,8 +497,11 @@ def propagate(
     `accuracy`, these floors are used without calibrating).
 
     The solve is jit-compiled here; repeated calls with the same shapes, dtypes and
-    static options do not recompile. It is differentiable in `leader0`, `rel0` and
-    `body` and may be vmapped over scenarios.
+    static options do not recompile. Eager calls of up to 256 followers are compiled
+    for a rounded-up count (32, 48, 64, ...; the extra followers are copies of the
+    last, cut from the result) and up to 256 output times likewise (16, 32, ...), so
+    calls with a few more or fewer followers or outputs reuse one program. It is
+    differentiable in `leader0`, `rel0` and `body` and may be vmapped over scenarios.
     """
     if model not in ("nonlinear", "linear"):
         raise ValueError(f"model must be 'nonlinear' or 'linear', got {model!r}")
@@ -567,6 +570,13 @@ def propagate(
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             shards = _shard_devices(devices, rel.shape[0], host_checked)
+            n, n_times = rel.shape[0], ts.shape[0]
+            rel_main, disturbance_main, ts_main = rel, disturbance, ts
+            if host_checked:
+                # Eager solves are compiled for rounded-up shapes (see shape_bucket).
+                rel_main, disturbance_main = _pad_followers(rel, disturbance,
+                                                            shape_bucket(n, 32))
+                ts_main = _pad_times(ts, shape_bucket(n_times, 16))
             other_processes = shards is not None and any(
                 d.process_index != jax.process_index() for d in shards
             )
@@ -582,7 +592,7 @@ def propagate(
                 # Arrays, not Python floats (static in filter_jit): one compiled solve
                 # serves every tolerance.
                 rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
-                arrays = (leader0, rel, ts, body, rtol, atol, disturbance)
+                arrays = (leader0, rel_main, ts_main, body, rtol, atol, disturbance_main)
                 if other_processes:
                     # jax.distributed: every process holds the same inputs; as arrays
                     # replicated over all processes' devices, each device then solves
@@ -628,6 +638,9 @@ def propagate(
                     out = jax.tree.map(lambda x: jnp.asarray(gather(x)) if eqx.is_array(x)
                                        else x, out)
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = out
+            if rel_main.shape[0] != n or ts_main.shape[0] != n_times:
+                ts_out, leader = ts_out[:n_times], leader[:n_times]
+                relative, t_f = relative[:n_times, :n], t_f[:n]
             if throw and host_checked and result != diffrax.RESULTS.successful:
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
     if single:
@@ -637,6 +650,42 @@ def propagate(
     if throw:
         traj = _raise_if_below_surface(traj, body)
     return traj
+
+
+def shape_bucket(n: int, least: int) -> int:
+    """The length an eager solve compiles for, `n` followers or output times: at least
+    `least`, then multiples of 16 up to 256, above that `n` itself. Solves of 1 to 32
+    followers at 2 to 16 output times then share one program, where each shape
+    compiled its own (~10-20 s each); at these sizes the fixed costs per step dominate,
+    and the padding costs little (measured at 10 orbits: 1 to 32 followers within the
+    noise of each other). Above 256 the padding would cost in proportion."""
+    if n == 0 or n > 256:
+        return n
+    return max(least, -(-n // 16) * 16)
+
+
+def _pad_times(ts, total):
+    """Output times `(T,)` padded to `total` with repeats of the last: the solve ends at
+    `ts[-1]` all the same, and the repeats are its final state."""
+    if total == ts.shape[0]:
+        return ts
+    return jnp.concatenate([ts, jnp.broadcast_to(ts[-1:], (total - ts.shape[0],))])
+
+
+def _pad_followers(rel, disturbance, total):
+    """`rel` (N, 6) and the disturbance's per-follower leaves padded to `total` with
+    copies of the last follower. A copy has the same dynamics, so it changes neither the
+    step sizes (the error norm is the worst follower's) nor any other follower."""
+    if total == rel.shape[0]:
+        return rel, disturbance
+    rel = _pad((rel,), total)[0]
+    if disturbance is None or not disturbance.per_follower or disturbance.followers is None:
+        return rel, disturbance
+    followers = jax.tree_util.tree_map_with_path(
+        lambda p, x: _pad((x,), total)[0] if disturbance._batched(p, x) else x,
+        disturbance.followers,
+    )
+    return rel, eqx.tree_at(lambda d: d.followers, disturbance, followers)
 
 
 # Below this many followers per device, splitting costs more than it saves. Measured
