@@ -498,10 +498,10 @@ def propagate(
 
     The solve is jit-compiled here; repeated calls with the same shapes, dtypes and
     static options do not recompile. Eager calls of up to 256 followers are compiled
-    for a rounded-up count (32, 48, 64, ...; the extra followers are copies of the
-    last, cut from the result) and up to 256 output times likewise (16, 32, ...), so
-    calls with a few more or fewer followers or outputs reuse one program. It is
-    differentiable in `leader0`, `rel0` and `body` and may be vmapped over scenarios.
+    for a rounded-up count (1, 2, 4, 8, 16, 32, 48, 64, ...; the extra followers are
+    copies of the last, cut from the result), so calls with a few more or fewer
+    followers reuse one program. It is differentiable in `leader0`, `rel0` and `body`
+    and may be vmapped over scenarios.
     """
     if model not in ("nonlinear", "linear"):
         raise ValueError(f"model must be 'nonlinear' or 'linear', got {model!r}")
@@ -570,13 +570,11 @@ def propagate(
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             shards = _shard_devices(devices, rel.shape[0], host_checked)
-            n, n_times = rel.shape[0], ts.shape[0]
-            rel_main, disturbance_main, ts_main = rel, disturbance, ts
+            n = rel.shape[0]
+            rel_main, disturbance_main = rel, disturbance
             if host_checked:
-                # Eager solves are compiled for rounded-up shapes (see shape_bucket).
-                rel_main, disturbance_main = _pad_followers(rel, disturbance,
-                                                            shape_bucket(n, 32))
-                ts_main = _pad_times(ts, shape_bucket(n_times, 16))
+                # Eager solves are compiled for a rounded-up follower count (shape_bucket).
+                rel_main, disturbance_main = _pad_followers(rel, disturbance, shape_bucket(n))
             other_processes = shards is not None and any(
                 d.process_index != jax.process_index() for d in shards
             )
@@ -592,7 +590,7 @@ def propagate(
                 # Arrays, not Python floats (static in filter_jit): one compiled solve
                 # serves every tolerance.
                 rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
-                arrays = (leader0, rel_main, ts_main, body, rtol, atol, disturbance_main)
+                arrays = (leader0, rel_main, ts, body, rtol, atol, disturbance_main)
                 if other_processes:
                     # jax.distributed: every process holds the same inputs; as arrays
                     # replicated over all processes' devices, each device then solves
@@ -638,9 +636,8 @@ def propagate(
                     out = jax.tree.map(lambda x: jnp.asarray(gather(x)) if eqx.is_array(x)
                                        else x, out)
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = out
-            if rel_main.shape[0] != n or ts_main.shape[0] != n_times:
-                ts_out, leader = ts_out[:n_times], leader[:n_times]
-                relative, t_f = relative[:n_times, :n], t_f[:n]
+            if rel_main.shape[0] != n:
+                relative, t_f = _cut_padding(relative, t_f, n)
             if throw and host_checked and result != diffrax.RESULTS.successful:
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
     if single:
@@ -652,24 +649,26 @@ def propagate(
     return traj
 
 
-def shape_bucket(n: int, least: int) -> int:
-    """The length an eager solve compiles for, `n` followers or output times: at least
-    `least`, then multiples of 16 up to 256, above that `n` itself. Solves of 1 to 32
-    followers at 2 to 16 output times then share one program, where each shape
-    compiled its own (~10-20 s each); at these sizes the fixed costs per step dominate,
-    and the padding costs little (measured at 10 orbits: 1 to 32 followers within the
-    noise of each other). Above 256 the padding would cost in proportion."""
-    if n == 0 or n > 256:
+def shape_bucket(n: int) -> int:
+    """The follower count an eager solve of `n` followers is compiled for: the next
+    power of two up to 32, then multiples of 16 up to 256, above that `n` itself.
+    Solves of 5 to 8 followers (or 17 to 32, 33 to 48, ...) then share one program,
+    where each N compiled its own (~10-20 s). The extra followers cost little where
+    the fixed costs per step dominate (measured, 10 LEO orbits, 11 outputs: 1 follower
+    14.9 ms, padded to 32 20.2 ms); above 256 they would cost in proportion. (Padding
+    the output times too, with repeats of the last, was tried and dropped: each repeat
+    cost a step's worth of work, +50 % for 2 outputs.)"""
+    if n <= 32:
+        return 1 << max(n - 1, 0).bit_length() if n else 0
+    if n > 256:
         return n
-    return max(least, -(-n // 16) * 16)
+    return -(-n // 16) * 16
 
 
-def _pad_times(ts, total):
-    """Output times `(T,)` padded to `total` with repeats of the last: the solve ends at
-    `ts[-1]` all the same, and the repeats are its final state."""
-    if total == ts.shape[0]:
-        return ts
-    return jnp.concatenate([ts, jnp.broadcast_to(ts[-1:], (total - ts.shape[0],))])
+@functools.partial(jax.jit, static_argnums=2)
+def _cut_padding(relative, t_f, n):
+    # One dispatch (and one small compile per shape) for both cuts.
+    return relative[:, :n], t_f[:n]
 
 
 def _pad_followers(rel, disturbance, total):

@@ -133,8 +133,12 @@ def test_new_targets_and_tolerances_do_not_recompile():
     rtols = {float(fj.propagate(leader0, rel0, ts, accuracy=a).rtol)
              for a in (1e-3, 1e-5, 1e-6, 3e-7)}
     assert len(rtols) == 4
-    # Another formation size: the calibration is still the same programs.
-    fj.propagate(leader0, jnp.concatenate([rel0, rel0 * 0.5]), ts, accuracy=1e-5)
+    # Another formation size, beyond the rounded-up count the first was compiled for
+    # (propagate's shape_bucket): the calibration is still the same programs.
+    copies = -(-33 // rel0.shape[0])
+    bigger = jnp.concatenate([rel0 * (1.0 - 0.02 * k) for k in range(copies)])
+    assert _propagate.shape_bucket(bigger.shape[0]) > _propagate.shape_bucket(rel0.shape[0])
+    fj.propagate(leader0, bigger, ts, accuracy=1e-5)
     assert _calibration_programs() == sizes[0]
     assert _propagate._solve_nonlinear._cached._cache_size() == sizes[1] + 1
 

@@ -75,39 +75,41 @@ def test_chunks_against_truth(small_chunks):
     assert np.all(err.max(axis=0) < 1e-7 * sep + 1e-9)
 
 
-def test_nearby_shapes_share_one_program_and_each_follower_stays_its_own():
-    # Eager solves are compiled for rounded-up follower and output counts (padded with
-    # copies of the last follower and repeats of the last time, then cut back), so a
-    # second call with more followers and more outputs compiles nothing; each follower
-    # still matches its own ECI truth, so the padding moved nothing.
-    r_l, v_l, r_f, v_f = _formation(5, seed=3, sep=(0.5, 8.0))
+def test_nearby_follower_counts_share_one_program_and_each_follower_stays_its_own():
+    # Eager solves are compiled for a rounded-up follower count (padded with copies of
+    # the last follower, then cut back), so a second call with more followers compiles
+    # nothing; each follower still matches its own ECI truth, so the padding moved
+    # nothing.
+    r_l, v_l, r_f, v_f = _formation(7, seed=3, sep=(0.5, 8.0))
     leader0, rel0 = fj.leader_from_eci(r_l, v_l), fj.relative_from_eci(r_l, v_l, r_f, v_f)
+    assert _propagate.shape_bucket(5) == _propagate.shape_bucket(7)
+    ts = np.linspace(0.0, 3 * PERIOD, 9)
     kw = dict(rtol=1e-10, atol=1e-11)
     program = _propagate._solve_nonlinear._cached
-    few = fj.propagate(leader0, rel0[:2], np.linspace(0.0, 2 * PERIOD, 4), **kw)
+    few = fj.propagate(leader0, rel0[:5], ts, **kw)
     size = program._cache_size()
-    ts = np.linspace(0.0, 3 * PERIOD, 9)
     traj = fj.propagate(leader0, rel0, ts, **kw)
     assert program._cache_size() == size
-    assert few.relative.shape == (4, 2, 6) and few.surface_time.shape == (2,)
-    assert traj.relative.shape == (9, 5, 6) and traj.leader.shape == (9, 6)
-    assert traj.surface_time.shape == (5,)
-    np.testing.assert_array_equal(traj.ts, ts)
+    assert few.relative.shape == (9, 5, 6) and few.surface_time.shape == (5,)
+    assert traj.relative.shape == (9, 7, 6) and traj.surface_time.shape == (7,)
     truth = ref.relative_truth(r_l, v_l, r_f, v_f, ts)
     err = np.linalg.norm(np.asarray(traj.relative)[..., :3] - truth[..., :3], axis=-1)
     sep = np.linalg.norm(rel0[:, :3], axis=1)
     assert np.all(err.max(axis=0) < 1e-7 * sep + 1e-9)
 
 
-def test_a_chunk_is_solved_on_its_own(small_chunks):
+def test_a_chunk_is_solved_on_its_own(monkeypatch):
+    # Chunks of 4: the 7 followers are compiled as 8 (shape_bucket), chunk 1 holds
+    # followers 4..6 and a copy of 6, as does the solve of those three alone (also
+    # compiled as 4). It takes its own steps, so the states must be the same.
+    monkeypatch.setattr(_solver, "CHUNK", 4)
     leader0, rel0 = _inputs(7)
     ts = jnp.linspace(0.0, 2 * PERIOD, 5)
     kw = dict(rtol=1e-9, atol=1e-10)
     whole = fj.propagate(leader0, rel0, ts, **kw)
-    # Chunk 1 (followers 3..5) takes its own steps: solving those three alone must give
-    # the same states.
-    alone = fj.propagate(leader0, rel0[3:6], ts, **kw)
-    np.testing.assert_allclose(whole.relative[:, 3:6], alone.relative, rtol=0, atol=1e-12)
+    assert _solver.chunk_layout(_propagate.shape_bucket(7), 4) == (2, 4)
+    alone = fj.propagate(leader0, rel0[4:7], ts, **kw)
+    np.testing.assert_allclose(whole.relative[:, 4:7], alone.relative, rtol=0, atol=1e-12)
 
 
 def test_split_over_devices_equals_one_device():
@@ -122,7 +124,7 @@ def test_split_over_devices_equals_one_device():
     # Each device solves its half as one chunk with its own steps, as one device does
     # with that half alone. The halves are of the follower count the solve was compiled
     # for (the second is padded with copies of its last follower).
-    half = _propagate.shape_bucket(n, 32) // 2
+    half = _propagate.shape_bucket(n) // 2
     assert _solver.chunk_layout(2 * half, _solver.CHUNK, 2) == (1, half)
     for part in (slice(0, half), slice(half, n)):
         one = fj.propagate(leader0, rel0[part], ts, devices=jax.local_devices()[:1], **kw)
