@@ -15,10 +15,7 @@ a checkout of the earlier code (a git worktree), each in fresh processes:
     python benchmarks/bench_conversions.py --baseline /tmp/prev
 """
 
-import argparse
-import json
 import os
-import subprocess
 import sys
 import time
 
@@ -29,6 +26,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import formation_jax as fj  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _checkouts import checkouts, last_json, run_in  # noqa: E402
 
 # The inputs come from the tests' plain-numpy reference, not from the library, so that a
 # first call really is the first of its program.
@@ -72,18 +72,10 @@ def timed(thunk):
     return time.perf_counter() - t
 
 
-def _run(tree, code):
-    """stdout of `code` in a fresh process importing formation_jax from `tree`."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([tree, os.path.dirname(__file__)]))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, env=env, cwd=os.path.dirname(__file__))
-    return out.stdout
-
-
 def first_call(tree, name):
     """Seconds of the first call of conversion `name` in a fresh process."""
-    return float(_run(tree, f"import bench_conversions as b; "
-                            f"print(b.timed(b.cases()[{name!r}]))").split()[-1])
+    return float(run_in(tree, f"import bench_conversions as b; "
+                              f"print(b.timed(b.cases()[{name!r}]))").split()[-1])
 
 
 def warm_calls(tree, repeats):
@@ -94,16 +86,11 @@ def warm_calls(tree, repeats):
             "    b.timed(c)\n"
             f"    out[name] = statistics.median(b.timed(c) for _ in range({repeats}))\n"
             "print(json.dumps(out))")
-    return json.loads(_run(tree, code).splitlines()[-1])
+    return last_json(tree, code)
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--baseline", required=True, help="checkout of the earlier code")
-    p.add_argument("--repeats", type=int, default=50)
-    args = p.parse_args()
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    trees = {"baseline": os.path.abspath(args.baseline), "this": here}
+    args, trees = checkouts(__doc__, 50)
     print(f"{N} followers, float64, CPU; baseline {trees['baseline']}; "
           f"warm: median of {args.repeats}")
     print(f"{'':26s} {'baseline':>10s} {'this':>10s} {'ratio':>7s}")

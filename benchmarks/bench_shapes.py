@@ -18,10 +18,7 @@ each in fresh processes: this one and `--baseline` (a git worktree of the earlie
     python benchmarks/bench_shapes.py --baseline /tmp/prev
 """
 
-import argparse
-import json
 import os
-import subprocess
 import sys
 import time
 
@@ -32,6 +29,9 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import formation_jax as fj  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _checkouts import checkouts, last_json  # noqa: E402
 
 SWEEP = (2, 3, 4, 6, 7, 8, 20, 30)  # follower counts
 WARM_N = (1, 3, 5, 17, 40, 100, 200)
@@ -81,31 +81,18 @@ def warm(repeats):
     return out
 
 
-def _run(tree, code):
-    """stdout of `code` in a fresh process importing formation_jax from `tree`."""
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([tree, os.path.dirname(__file__)]))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, env=env, cwd=os.path.dirname(__file__))
-    return json.loads(out.stdout.splitlines()[-1])
-
-
 def main():
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--baseline", required=True, help="checkout of the earlier code")
-    p.add_argument("--repeats", type=int, default=15)
-    args = p.parse_args()
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    trees = {"baseline": os.path.abspath(args.baseline), "this": here}
+    args, trees = checkouts(__doc__, 15)
     print(f"LEO, {ORBITS} orbits, float64, {jax.device_count()} CPU device(s) in this "
           f"process; baseline {trees['baseline']}")
-    swept = {k: _run(t, "import json, bench_shapes as b; print(json.dumps(b.sweep()))")
+    swept = {k: last_json(t, "import json, bench_shapes as b; print(json.dumps(b.sweep()))")
              for k, t in trees.items()}
     print(f"sweep of {SWEEP} followers, 11 outputs, fresh process, default accuracy:")
     for k in trees:
         print(f"  {k:9s} {swept[k][0]:7.1f} s, {swept[k][1]} main-solve programs")
     print(f"  ratio     {swept['baseline'][0] / swept['this'][0]:7.2f}x")
-    warmed = _run(trees["this"], f"import json, bench_shapes as b; "
-                                 f"print(json.dumps(b.warm({args.repeats})))")
+    warmed = last_json(trees["this"], f"import json, bench_shapes as b; "
+                                      f"print(json.dumps(b.warm({args.repeats})))")
     print(f"warm calls of this checkout, rtol 1e-9, 11 outputs, padded and unpadded "
           f"interleaved in one process, median of {args.repeats}:")
     print(f"  {'N':>5s} {'compiled for':>12s} {'padded':>9s} {'unpadded':>9s} {'cost':>6s}")
