@@ -654,10 +654,10 @@ def shape_bucket(n: int) -> int:
     power of two up to 32, then multiples of 16 up to 256, above that `n` itself.
     Solves of 5 to 8 followers (or 17 to 32, 33 to 48, ...) then share one program,
     where each N compiled its own (~10-20 s). The extra followers cost little where
-    the fixed costs per step dominate (measured, 10 LEO orbits, 11 outputs: 1 follower
-    14.9 ms, padded to 32 20.2 ms); above 256 they would cost in proportion. (Padding
-    the output times too, with repeats of the last, was tried and dropped: each repeat
-    cost a step's worth of work, +50 % for 2 outputs.)"""
+    the fixed costs per step dominate (benchmarks/bench_shapes.py, warm calls: at most
+    1.15x, 17 followers compiled as 32); above 256 they would cost in proportion.
+    (Padding the output times too, with repeats of the last, was tried and dropped:
+    each repeat cost a step's worth of work, +50 % for 2 outputs.)"""
     if n <= 32:
         return 1 << max(n - 1, 0).bit_length() if n else 0
     if n > 256:
