@@ -32,7 +32,14 @@ from ._disturbance import check_disturbance
 from ._elements import _elements_to_plane, leader_elements
 from ._frames import check_leader
 from ._propagate import _check_separation_for_zero_atol, _solve_nonlinear, check_relative
-from ._solver import DEFAULT_ATOL, DEFAULT_RTOL, UNSET, SolverOptions, solver_options
+from ._solver import (
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
+    UNSET,
+    FormationDopri8,
+    SolverOptions,
+    solver_options,
+)
 from ._validate import (
     check_times,
     floor_tolerances,
@@ -311,8 +318,15 @@ def _solve(leader0, rel, ts, body, tol, options):
     disturbance = options["disturbance"]
     if disturbance is not None:
         disturbance = check_disturbance(disturbance, rel.shape[0], None)
+    solver = options["solver"]
+    if solver is None:
+        # propagate's own solver, with its stages written out whatever the follower
+        # count: vmapped over a chunk's samples, the state is the chunk's, larger than
+        # the one sample the trace sees (FormationDopri8.looped).
+        solver = FormationDopri8(dense=not options["step_to_outputs"], second_order=True,
+                                 looped=False)
     _, leader, relative, _, result, _ = _solve_nonlinear(
-        leader0, rel, ts, body, tol[0], tol[1], options["solver"], options["max_steps"],
+        leader0, rel, ts, body, tol[0], tol[1], solver, options["max_steps"],
         diffrax.ForwardMode(), False, diffrax.NoProgressMeter(), options["dt0"],
         options["step_to_outputs"], disturbance, True,
     )

@@ -7,7 +7,8 @@ the controller defined here. This module sits below all of them and imports none
 them (only the dynamics and the input checks).
 
 The formation solver (`FormationDopri8`, below) is Dopri8 written out as one fused step
-for a leader and N followers.
+for a leader and N followers. (For small formations, where compiling the step is most
+of a call's cost, the step loops over its stages instead: `FormationDopri8.looped`.)
 
 Why not `diffrax.Dopri8` on the formation state: its generic Runge-Kutta step keeps the
 stage derivatives in one stacked buffer and forms every stage from it, and XLA:CPU then
@@ -36,6 +37,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.extend
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
@@ -491,8 +493,20 @@ def _combine(y0, dt, coeffs, ks):
 
 
 class FormationDopri8(diffrax.AbstractAdaptiveSolver):
-    """Dormand-Prince 8(7) (the tableau of `diffrax.Dopri8`) with every stage written
-    out and the vector field kept in kernels of its own; for the formation solve.
+    """Dormand-Prince 8(7) (the tableau of `diffrax.Dopri8`) with the vector field kept
+    in kernels of its own; for the formation solve.
+
+    `looped` chooses between two forms of the same step: `True` loops over the stages
+    (`lax.fori_loop`: the compiled program holds one field evaluation), `False` writes
+    the 13 stages out (each combination reads only its nonzero coefficients' stage
+    derivatives). `None`, the default, loops for states under `LOOPED_STAGES_STATE`
+    floats (about 170 followers for `propagate`, 13 for `stm` with the leader's columns),
+    where compiling is most of a call's cost. Measured below that size
+    (benchmarks/bench_stage_loop.py, benchmarks/README.md), the loop's first call (trace
+    and compile) took 0.55-0.85x as long as the written-out step's, its warm calls
+    0.9-1.25x as long for `propagate` and 1.1-1.45x for `stm`. Pass `looped=False` for
+    many warm calls of one small formation, or under a `jax.vmap` over many lanes (the
+    size the choice sees is one lane's).
 
     `dense=True` keeps all stages for Dopri8's 7th-order dense output (outputs between
     step ends); otherwise outputs are taken at step ends (`step_to_outputs`), and the
@@ -507,6 +521,10 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     """
 
     dense: bool = eqx.field(static=True, default=False)
+    # Whether the step loops over its stages (one field evaluation in the program,
+    # compiled in about half the time) or has them written out (faster per step);
+    # None: looped for states under `LOOPED_STAGES_STATE` floats. See `_stages`.
+    looped: bool | None = eqx.field(static=True, default=None)
     # The state is a FormationState with the followers as six arrays (x, y, z, x', y',
     # z'): the first three derivatives are then the stage's own velocities, taken from
     # it rather than from the field, whose copies of them are otherwise kernels of
@@ -536,9 +554,10 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         inputs = (terms, t0, t1, y0, args, solver_state)
         if self.checkpointed:
-            y1, y_error, ks = _replayed_stages(inputs, made_jump, self.second_order)
+            y1, y_error, ks = _replayed_stages(inputs, made_jump, self.second_order,
+                                               self.looped)
         else:
-            y1, y_error, ks = _stages(inputs, made_jump, self.second_order)
+            y1, y_error, ks = _stages(inputs, made_jump, self.second_order, self.looped)
         if self.dense:
             # Dopri8's interpolant takes the stage increments dt * f_i.
             dt = t1 - t0
@@ -692,8 +711,16 @@ def _second_order_derivative(y, leader_rate, accelerations):
     return FormationState(leader_rate, (*y.relative[3:], *accelerations))
 
 
-def _stages(inputs, made_jump, second_order=False):
-    """(y1, error estimate, the stage derivatives) of one Dopri8 step."""
+def _stages(inputs, made_jump, second_order=False, looped=None):
+    """(y1, error estimate, the stage derivatives) of one Dopri8 step.
+
+    Two forms of the same step (`looped`; by default chosen from the state's size,
+    `LOOPED_STAGES_STATE`): the stages written out (below), or a `lax.fori_loop` over
+    them (`_looped_stages`)."""
+    if looped is None:
+        looped = sum(x.size for x in jax.tree.leaves(inputs[3])) < LOOPED_STAGES_STATE
+    if looped:
+        return _looped_stages(inputs, made_jump, second_order)
     terms, t0, t1, y0, args, solver_state = inputs
     tableau = diffrax.Dopri8.tableau
     f0 = kernel_cond(made_jump, lambda y0, state: terms.vf(t0, y0, args),
@@ -734,6 +761,57 @@ def _stages(inputs, made_jump, second_order=False):
     return y1, y_error, tuple(ks)
 
 
+# State size (floats) below which the step loops over its stages (FormationDopri8.looped):
+# up to ~170 followers in `propagate`, where the loop's warm calls took 0.9-1.25x the
+# written-out step's and its first call 0.55-0.85x. Above it the loop's warm calls took
+# 1.3-1.55x as long (300 and 1,000 followers; benchmarks/bench_stage_loop.py).
+LOOPED_STAGES_STATE = 1024
+
+
+def _looped_stages(inputs, made_jump, second_order):
+    """`_stages` as a `lax.fori_loop` over the 13 stages after the first: the program
+    holds one field evaluation instead of 13, so it compiles in about half the time;
+    each stage reads all 14 stage derivatives (zeros beyond its own), which costs once
+    they outgrow the cache. The state is raveled into one array inside the loop, so a
+    stage is a few kernels (its combination, the field, the write of its derivative)
+    whatever the number of the state's leaves."""
+    terms, t0, t1, y0, args, solver_state = inputs
+    a, c, b_err = _tableau()
+    last = a.shape[0] - 1
+    dt = t1 - t0
+    flat0, unravel = jax.flatten_util.ravel_pytree(y0)
+    a_, c_ = jnp.asarray(a, flat0.dtype), jnp.asarray(c, flat0.dtype)
+    f0 = kernel_cond(made_jump, lambda y0, state: terms.vf(t0, y0, args),
+                     lambda y0, state: state, y0, solver_state)
+
+    def evaluated(t, flat):
+        y = unravel(flat)
+        f = terms.vf(t, y, args)
+        if second_order:  # the velocities' derivatives are the state's own velocities
+            f = _second_order_derivative(y, f.leader, f.relative[3:])
+        return jax.flatten_util.ravel_pytree(f)[0]
+
+    def not_finite(t, flat):
+        return jnp.full(flat.shape, jnp.nan, flat.dtype)
+
+    def stage(i, carry):
+        ks, _ = carry
+        row = a_[i]
+        # sum_j a_ij k_j written as one elementwise sum (a dot over the stage axis is a
+        # library call on the CPU).
+        flat = flat0 + dt * functools.reduce(jnp.add, [row[j] * ks[j] for j in range(last + 1)])
+        t_i = t0 + c_[i] * dt
+        # The predicate is always true for a finite step; see `_stages`.
+        return ks.at[i].set(kernel_cond(jnp.isfinite(t_i), evaluated, not_finite, t_i, flat)), flat
+
+    ks = jnp.zeros((last + 1, flat0.size), flat0.dtype).at[0].set(
+        jax.flatten_util.ravel_pytree(f0)[0])
+    ks, y1 = jax.lax.fori_loop(1, last + 1, stage, (ks, flat0))  # first same as last
+    y_error = dt * functools.reduce(
+        jnp.add, [float(b) * ks[j] for j, b in enumerate(b_err) if b != 0])
+    return unravel(y1), unravel(y_error), tuple(unravel(ks[j]) for j in range(last + 1))
+
+
 # Why the checkpointed step has a backward pass of its own: RecursiveCheckpointAdjoint
 # recomputes steps from its checkpoints inside `jax.vjp` of the loop body, i.e. it runs
 # the linearized step, which XLA compiles, and rounds, differently from the forward's.
@@ -747,22 +825,22 @@ def _stages(inputs, made_jump, second_order=False):
 # forward's own computation, and the step's backward pass is its Runge-Kutta adjoint
 # (`_stages_adjoint`), evaluated at the stages that computation produced.
 @eqx.filter_custom_vjp
-def _replayed_stages(inputs, made_jump, second_order):
-    return _stages(inputs, made_jump, second_order)
+def _replayed_stages(inputs, made_jump, second_order, looped):
+    return _stages(inputs, made_jump, second_order, looped)
 
 
 @_replayed_stages.def_fwd
-def _replayed_stages_fwd(perturbed, inputs, made_jump, second_order):
+def _replayed_stages_fwd(perturbed, inputs, made_jump, second_order, looped):
     del perturbed
-    out = _stages(inputs, made_jump, second_order)
+    out = _stages(inputs, made_jump, second_order, looped)
     # The residuals are the stage derivatives, an output anyway; the backward pass has
     # the inputs.
     return out, out[2]
 
 
 @_replayed_stages.def_bwd
-def _replayed_stages_bwd(ks, grad_out, perturbed, inputs, made_jump, second_order):
-    del perturbed
+def _replayed_stages_bwd(ks, grad_out, perturbed, inputs, made_jump, second_order, looped):
+    del perturbed, looped
     return _stages_adjoint(inputs, made_jump, second_order, ks, grad_out)
 
 

@@ -50,6 +50,31 @@ def test_same_steps_and_states_as_diffrax_dopri8():
     assert np.all(diff < 1e-7 * sep)
 
 
+@pytest.mark.parametrize("orbit", ["leo", "e07"])
+def test_looped_and_written_out_stages_both_match_truth(orbit):
+    # The two forms of the step (FormationDopri8.looped): a loop over the stages, the
+    # default for small states, and the stages written out, the default for large ones.
+    # Each against the ECI truth, on a near-circular LEO orbit and on e = 0.7 from
+    # perigee, where the steps vary by ~50x over an orbit.
+    a, e = (A, E) if orbit == "leo" else ((ref.RE + 500.0) / 0.3, 0.7)
+    r_l, v_l = ref.kepler_to_eci(a, e, 1.2, 0.4, 0.3, 0.0)
+    r_f, v_f = ref.bounded_followers(r_l, v_l, np.geomspace(0.3, 15.0, 4), 5)
+    r_f, v_f = np.asarray(r_f), np.asarray(v_f)
+    leader0, rel0 = fj.leader_from_eci(r_l, v_l), fj.relative_from_eci(r_l, v_l, r_f, v_f)
+    ts = np.linspace(0.0, 2 * 2 * np.pi * np.sqrt(a**3 / ref.MU), 5)
+    truth = ref.relative_truth(r_l, v_l, r_f, v_f, ts)
+    sep = np.linalg.norm(rel0[:, :3], axis=1)
+    runs = {}
+    for looped in (True, False):
+        solver = fj.FormationDopri8(second_order=True, looped=looped)
+        runs[looped] = fj.propagate(leader0, rel0, ts, rtol=1e-10, atol=1e-11, solver=solver)
+        err = np.linalg.norm(np.asarray(runs[looped].relative)[..., :3] - truth[..., :3],
+                             axis=-1)
+        assert np.all(err.max(axis=0) < 1e-7 * sep), (looped, err.max(axis=0) / sep)
+    # The same tableau and controller: the steps agree up to the order of operations.
+    assert abs(int(runs[True].num_steps) - int(runs[False].num_steps)) <= 2
+
+
 def test_dense_output_between_steps_matches_truth():
     # step_to_outputs=False takes Dopri8's dense output from the fused solver's stages.
     r_l, v_l, r_f, v_f = _formation(3)
@@ -146,7 +171,9 @@ def test_bad_devices(bad):
 def test_gradient_through_chunks_matches_finite_differences(monkeypatch):
     leader0, rel0 = _inputs(5)
     ts = jnp.linspace(0.0, PERIOD, 3)
-    kw = dict(rtol=1e-10, atol=1e-12)
+    # The stages written out, as for large formations: small ones loop over them by
+    # default, and the other gradient tests run that form.
+    kw = dict(rtol=1e-10, atol=1e-12, solver=fj.FormationDopri8(second_order=True, looped=False))
 
     def cost(rel):
         return jnp.sum(fj.propagate(leader0, rel, ts, **kw).relative[-1, :, :3] ** 2)
