@@ -512,6 +512,10 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     step ends); otherwise outputs are taken at step ends (`step_to_outputs`), and the
     interpolant is linear.
 
+    `second_order=True` is the layout `propagate` solves in: the relative positions'
+    derivatives are taken from the stage state's velocities instead of from the field.
+    Give it when passing this solver to `propagate` (e.g. to set `looped`).
+
     `checkpointed=True` is for reverse mode through
     `diffrax.RecursiveCheckpointAdjoint` (`propagate` sets it there): the step's
     recomputation then runs the step itself, so every step the checkpointed loop

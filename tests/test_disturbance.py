@@ -8,6 +8,7 @@ import pytest
 import reference as ref
 
 import formation_jax as fj
+from formation_jax import _propagate
 from formation_jax._dynamics import disturbed_leader_terms
 
 MM = 1e-6  # km
@@ -139,10 +140,14 @@ def test_against_eci_truth_with_the_same_forces(name):
 
 
 def test_piecewise_thrust_per_follower_against_truth():
-    r_l, v_l, r_f, v_f, ts, period = _leo(n_orbits=10, n_times=81)
+    # Three followers, each with its own thrust profile: the eager solve is compiled for
+    # four (shape_bucket), the fourth a copy of the third with its values, so this also
+    # checks that the padding keeps each follower's own parameters.
+    r_l, v_l, r_f, v_f, ts, period = _leo(n_orbits=10, n_times=81, seps=(1.0, 3.0, 5.0))
+    assert _propagate.shape_bucket(3) == 4
     rng = np.random.default_rng(0)
     grid = np.linspace(0.0, ts[-1] + 1.0, 21)  # grid times fall between outputs
-    values = rng.normal(size=(2, 20, 3)) * 2e-8
+    values = rng.normal(size=(3, 20, 3)) * 2e-8
     d = fj.FormationDisturbance(followers=fj.PiecewiseThrust(grid, values),
                                 per_follower=("values",))
 
