@@ -321,8 +321,9 @@ def _solve(leader0, rel, ts, body, tol, options):
     solver = options["solver"]
     if solver is None:
         # propagate's own solver, with its stages written out whatever the follower
-        # count: vmapped over a chunk's samples, the state is the chunk's, larger than
-        # the one sample the trace sees (FormationDopri8.looped).
+        # count: vmapped over a chunk's samples, the looped stages (the default for
+        # the one sample's state the trace sees) ran the leader-dispersion benchmark at
+        # 513 samples/s against 949-983 (benchmarks/README.md, 2026-12-25).
         solver = FormationDopri8(dense=not options["step_to_outputs"], second_order=True,
                                  looped=False)
     _, leader, relative, _, result, _ = _solve_nonlinear(

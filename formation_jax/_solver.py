@@ -505,8 +505,10 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     (benchmarks/bench_stage_loop.py, benchmarks/README.md), the loop's first call (trace
     and compile) took 0.55-0.85x as long as the written-out step's, its warm calls
     0.9-1.25x as long for `propagate` and 1.1-1.45x for `stm`. Pass `looped=False` for
-    many warm calls of one small formation, or under a `jax.vmap` over many lanes (the
-    size the choice sees is one lane's).
+    many warm calls of one small formation. Under a `jax.vmap` the choice sees one lane's
+    state, and either form can win: vmapped over 8-512 leaders with 3 followers each
+    the loop compiled 2-3x faster and ran 0.74-0.91x as long, while `monte_carlo`'s
+    leader-dispersed chunks ran faster written out, which it therefore uses.
 
     `dense=True` keeps all stages for Dopri8's 7th-order dense output (outputs between
     step ends); otherwise outputs are taken at step ends (`step_to_outputs`), and the
