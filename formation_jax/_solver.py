@@ -776,7 +776,8 @@ LOOPED_STAGES_STATE = 1024
 
 def _looped_stages(inputs, made_jump, second_order):
     """`_stages` as a `lax.fori_loop` over the 13 stages after the first: the program
-    holds one field evaluation instead of 13, so it compiles in about half the time;
+    holds one field evaluation instead of 13, and XLA compiled it in 0.45-0.6x the time
+    (`_solve_nonlinear` and `_stm` at a few followers, benchmarks/README.md);
     each stage reads all 14 stage derivatives (zeros beyond its own), which costs once
     they outgrow the cache. The state is raveled into one array inside the loop, so a
     stage is a few kernels (its combination, the field, the write of its derivative)

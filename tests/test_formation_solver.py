@@ -55,7 +55,7 @@ def test_looped_and_written_out_stages_both_match_truth(orbit):
     # The two forms of the step (FormationDopri8.looped): a loop over the stages, the
     # default for small states, and the stages written out, the default for large ones.
     # Each against the ECI truth, on a near-circular LEO orbit and on e = 0.7 from
-    # perigee, where the steps vary by ~50x over an orbit.
+    # perigee, where the step sizes change along the orbit.
     a, e = (A, E) if orbit == "leo" else ((ref.RE + 500.0) / 0.3, 0.7)
     r_l, v_l = ref.kepler_to_eci(a, e, 1.2, 0.4, 0.3, 0.0)
     r_f, v_f = ref.bounded_followers(r_l, v_l, np.geomspace(0.3, 15.0, 4), 5)
