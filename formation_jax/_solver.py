@@ -508,7 +508,8 @@ class FormationDopri8(diffrax.AbstractAdaptiveSolver):
     many warm calls of one small formation. Under a `jax.vmap` the choice sees one lane's
     state, and either form can win: vmapped over 8-512 leaders with 3 followers each
     the loop compiled 2-3x faster and ran 0.74-0.91x as long, while `monte_carlo`'s
-    leader-dispersed chunks ran faster written out, which it therefore uses.
+    leader-dispersed chunks ran faster written out in one noisy comparison of separate
+    processes, so it uses that form.
 
     `dense=True` keeps all stages for Dopri8's 7th-order dense output (outputs between
     step ends); otherwise outputs are taken at step ends (`step_to_outputs`), and the
@@ -778,8 +779,9 @@ def _looped_stages(inputs, made_jump, second_order):
     """`_stages` as a `lax.fori_loop` over the 13 stages after the first: the program
     holds one field evaluation instead of 13, and XLA compiled it in 0.45-0.6x the time
     (`_solve_nonlinear` and `_stm` at a few followers, benchmarks/README.md);
-    each stage reads all 14 stage derivatives (zeros beyond its own), which costs once
-    they outgrow the cache. The state is raveled into one array inside the loop, so a
+    each stage reads all 14 stage derivatives (zeros beyond its own), and its warm
+    calls were 1.3-1.55x the written-out step's at 300 and 1,000 followers (the cause
+    was not measured). The state is raveled into one array inside the loop, so a
     stage is a few kernels (its combination, the field, the write of its derivative)
     whatever the number of the state's leaves."""
     terms, t0, t1, y0, args, solver_state = inputs
