@@ -13,7 +13,11 @@ Compared against, in the same process, on the same samples (drawn with the same
   without its statistics).
 - leader dispersion (`--leader`): every sample has its own leader, so the honest
   baseline is `jax.vmap(propagate)` over the samples' (leader, rel) pairs, in pieces of
-  the chunk size (one piece of all samples would not fit in memory at 20,000).
+  the chunk size (one piece of all samples would not fit in memory at 20,000), at the
+  tolerances monte_carlo chose on the nominal formation (`MonteCarloResult.rtol`,
+  `.atol`). Also timed: the same vmap at the default accuracy target, which calibrates
+  each sample's tolerances inside the vmap (what a user gets by writing it plainly),
+  so it measures the calibration more than the propagation.
 
 Printed: samples/s of each, the ratios (monte_carlo's throughput over the baseline's;
 aim >= 0.8), and the first chunk's compile time (first call of a one-chunk run minus a
@@ -95,6 +99,12 @@ def _compile_time(chunk, **cov):
     return first - np.min([_wall(run) for _ in range(2)], axis=0)
 
 
+def _tolerances(**cov):
+    """(rtol, atol) that monte_carlo solves its samples at (one small campaign)."""
+    res = fj.monte_carlo(LEADER0, REL0, TS, KEY, 1, progress=False, **cov)
+    return res.rtol, res.atol
+
+
 def case(name, n, chunk, repeats, baselines, **cov):
     compile_s = _compile_time(chunk, **cov)
     mc = lambda: fj.monte_carlo(LEADER0, REL0, TS, KEY, n, chunk_size=chunk,  # noqa: E731
@@ -110,7 +120,7 @@ def case(name, n, chunk, repeats, baselines, **cov):
     print(f"{name}: n={n}, chunk={chunk}, N={REL0.shape[0]}, T={TS.shape[0]}, 5 orbits, "
           f"{len(jax.devices())} {jax.devices()[0].platform} device(s)")
     for k, (wall, cpu) in best.items():
-        print(f"  {k:<40} wall {wall:7.2f} s {n / wall:7.0f} samples/s | CPU {cpu:7.2f} s")
+        print(f"  {k:<72} wall {wall:7.2f} s {n / wall:7.0f} samples/s | CPU {cpu:7.2f} s")
     for k in baselines:
         wall, cpu = best[k] / best["monte_carlo"]
         print(f"  samples/s of monte_carlo / of {k}: wall {wall:.2f}x, CPU {cpu:.2f}x")
@@ -143,16 +153,22 @@ def main():
     if args.leader:
         n_l = n // 4
         leaders, rels = _samples(n_l, rel_cov=REL_COV, leader_cov=LEADER_COV)
-        one = jax.jit(jax.vmap(lambda lead, r: fj.propagate(
-            lead, r, TS, throw=False, adjoint="forward").relative))
+        cov = dict(rel_cov=REL_COV, leader_cov=LEADER_COV)
+        rtol, atol = _tolerances(**cov)
+        print(f"monte_carlo's tolerances (nominal calibration): rtol {rtol:.3g}, "
+              f"atol {atol:.3g} km")
 
-        def per_sample():
-            return [one(leaders[i:i + args.chunk], rels[i:i + args.chunk])
-                    for i in range(0, n_l, args.chunk)]
+        def vmapped(**tol):
+            one = jax.jit(jax.vmap(lambda lead, r: fj.propagate(
+                lead, r, TS, throw=False, adjoint="forward", **tol).relative))
+            return lambda: [one(leaders[i:i + args.chunk], rels[i:i + args.chunk])
+                            for i in range(0, n_l, args.chunk)]
 
-        case("leader dispersion", n_l, args.chunk, repeats,
-             {"jax.vmap(propagate) per chunk": per_sample},
-             rel_cov=REL_COV, leader_cov=LEADER_COV)
+        case("leader dispersion", n_l, args.chunk, repeats, {
+            "jax.vmap(propagate) per chunk, same rtol/atol": vmapped(rtol=rtol, atol=atol),
+            "jax.vmap(propagate) per chunk, default accuracy (calibrates per sample)":
+                vmapped(),
+        }, **cov)
 
 
 if __name__ == "__main__":

@@ -566,6 +566,9 @@ class MonteCarloResult(eqx.Module):
       followers over the output times, km; NaN for failed samples or N = 1.
     - `failed_indices` `(n_failed,)`, `failure_codes` `(n_failed,)`: bit flags `FAIL_*`;
       `failure_reasons(code)` spells them out.
+    - `rtol`, `atol` (km): the tolerances every sample was solved at: the ones given, or
+      those `accuracy` chose on the nominal formation (the same as
+      `propagate(leader0, rel0, ts, accuracy=...)` chooses).
 
     Distances are sampled at `ts` only: choose output times fine enough to resolve a
     close approach.
@@ -584,6 +587,8 @@ class MonteCarloResult(eqx.Module):
     min_follower_distance: np.ndarray
     failed_indices: np.ndarray
     failure_codes: np.ndarray
+    rtol: float
+    atol: float
 
     @property
     def n_failed(self) -> int:
@@ -686,8 +691,7 @@ def monte_carlo(
     - solver options and `disturbance` as `propagate` (the same disturbance for every
       sample). `accuracy` (km, default 1e-6 when neither `rtol` nor `atol` is given)
       is calibrated once, on the nominal formation, and the chosen tolerances are used
-      for every sample (`MonteCarloResult` does not carry them; call
-      `propagate(leader0, rel0, ts)` and read `Trajectory.rtol` to see them). For
+      for every sample (`MonteCarloResult.rtol` and `.atol` give them). For
       dispersions that widen the formation well beyond the nominal's separations, pass
       a tighter `accuracy` or `rtol`.
 
@@ -838,5 +842,5 @@ def monte_carlo(
     sep_max = np.where(n_ok > 0, s.sep_max, np.nan)
     return MonteCarloResult(
         np.asarray(ts), n_samples, n_ok, mean, cov, qs, sep_pct, sep_min, sep_max,
-        min_leader, min_follower, failed, codes[failed],
+        min_leader, min_follower, failed, codes[failed], float(rtol), float(atol),
     )

@@ -308,9 +308,17 @@ def test_monte_carlo_accepts_accuracy():
     cov = np.diag([1e-3] * 3 + [1e-6] * 3) ** 2
     key = jax.random.key(0)
     res = fj.monte_carlo(leader0, rel0, ts, key, 8, rel_cov=cov, progress=False, accuracy=1e-5)
+    nominal = fj.propagate(leader0, rel0, ts, accuracy=1e-5)
     fixed = fj.monte_carlo(leader0, rel0, ts, key, 8, rel_cov=cov, progress=False,
-                           rtol=float(fj.propagate(leader0, rel0, ts, accuracy=1e-5).rtol),
-                           atol=float(fj.propagate(leader0, rel0, ts, accuracy=1e-5).atol))
+                           rtol=float(nominal.rtol), atol=float(nominal.atol))
     np.testing.assert_array_equal(res.mean, fixed.mean)
+    # The result reports the tolerances its samples were solved at: those the nominal
+    # calibration chose (the same statistics, bit for bit, as with them given), and
+    # the given ones.
+    assert (res.rtol, res.atol) == (float(nominal.rtol), float(nominal.atol))
+    assert (fixed.rtol, fixed.atol) == (res.rtol, res.atol)
+    tight = fj.monte_carlo(leader0, rel0, ts, key, 8, rel_cov=cov, progress=False,
+                           rtol=1e-11, atol=1e-12)
+    assert (tight.rtol, tight.atol) == (1e-11, 1e-12)
     with pytest.raises(ValueError, match="accuracy=1e-05 and rtol=1e-09"):
         fj.monte_carlo(leader0, rel0, ts, key, 8, rel_cov=cov, accuracy=1e-5, rtol=1e-9)
