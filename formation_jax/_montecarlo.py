@@ -307,14 +307,14 @@ def _outcome(ok_in, solved, r_l, leader_finite, rel6, body):
     return code.astype(jnp.int32), sep, jnp.min(sep, axis=0).T, min_follower
 
 
-def _solve(leader0, rel, ts, body, tol, options):
+def _solve(leader0, rel, ts, body, tol, options, split_output=False):
     """`propagate(leader0, rel, ts, adjoint="forward", throw=False)` inside a chunk, at
     the tolerances `tol = (rtol, atol)`, arrays: the chunk is then one compiled program
     whatever the tolerances, and can be compiled while the calibration chooses them.
     propagate's input checks are not repeated: `_draw` has made them on each sample
     (`_valid_initial`) and `monte_carlo` on everything else, on the host. Returns
-    relative states `(T, N, 6)`, leader states `(T, 6)` and whether the solve
-    succeeded."""
+    relative states `(T, N, 6)` (with `split_output`, six `(T, N)` arrays), leader states
+    `(T, 6)` and whether the solve succeeded."""
     disturbance = options["disturbance"]
     if disturbance is not None:
         disturbance = check_disturbance(disturbance, rel.shape[0], None)
@@ -329,7 +329,7 @@ def _solve(leader0, rel, ts, body, tol, options):
     _, leader, relative, _, result, _ = _solve_nonlinear(
         leader0, rel, ts, body, tol[0], tol[1], solver, options["max_steps"],
         diffrax.ForwardMode(), False, diffrax.NoProgressMeter(), options["dt0"],
-        options["step_to_outputs"], disturbance, True,
+        options["step_to_outputs"], disturbance, True, split_output=split_output,
     )
     return relative, leader, result == diffrax.RESULTS.successful
 
@@ -380,8 +380,10 @@ def _shared_solve(index, key, sampler, leader0, rel0, ts, body, tol, options):
     options = dict(options, disturbance=_repeat_followers(options["disturbance"], c))
     # Follower-major, so that the solution reshapes to the sample-minor layout.
     rel_s = jnp.swapaxes(rel_s, 0, 1).reshape(n * c, 6)
-    relative, leader, solved = _solve(leader0, rel_s, ts, body, tol, options)
-    rel6 = jnp.moveaxis(relative.reshape(ts.shape[0], n, c, 6), -1, 0)
+    relative, leader, solved = _solve(leader0, rel_s, ts, body, tol, options,
+                                      split_output=True)
+    # Follower-major, component by component: the layout reshapes for free.
+    rel6 = jnp.stack(relative).reshape(6, ts.shape[0], n, c)
     r_l = leader[:, 0, None, None]
     leader_finite = jnp.all(jnp.isfinite(leader))
     code, sep, min_leader, min_follower = _outcome(ok_in, solved, r_l, leader_finite,

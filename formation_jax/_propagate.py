@@ -203,7 +203,7 @@ def _per_follower_leaves(disturbance):
 @eqx.filter_jit
 def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
                      progress_meter, dt0, step_to_outputs, disturbance=None,
-                     host_checked=False, devices=None, chunk_size=CHUNK):
+                     host_checked=False, devices=None, chunk_size=CHUNK, split_output=False):
     del host_checked  # static: keeps the callback-free trace apart in jit's cache
     inputs = (leader0, rel0, ts, body, disturbance, rtol, atol, dt0)
 
@@ -211,7 +211,7 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         leader0, rel0, ts, body, disturbance, rtol, atol, dt0 = inputs
         return _solve_formation(leader0, rel0, ts, body, rtol, atol, solver, max_steps,
                                 adjoint, throw, progress_meter, dt0, step_to_outputs,
-                                disturbance, devices, chunk_size)
+                                disturbance, devices, chunk_size, split_output)
 
     checkpointed = isinstance(adjoint, diffrax.RecursiveCheckpointAdjoint)
     if solver is not None:
@@ -227,7 +227,14 @@ def _solve_nonlinear(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
 
 
 def _solve_formation(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adjoint, throw,
-                     progress_meter, dt0, step_to_outputs, disturbance, devices, chunk_size):
+                     progress_meter, dt0, step_to_outputs, disturbance, devices, chunk_size,
+                     split_output=False):
+    """The formation solve behind `_solve_nonlinear`: `(ts, leader (T, 6), relative,
+    steps, result, (t_f (N,), t_l))`, `relative` `(T, N, 6)`, or with `split_output` the
+    solver's own six `(T, N)` arrays (x, y, z, x', y', z'), for callers that want the
+    components apart (monte_carlo: interleaving them into `(T, N, 6)` and taking them
+    apart again cost more than its statistics); the surface times are then only those
+    the step control saw."""
     n = rel0.shape[0]
     parts = 1 if devices is None else len(devices)
     n_chunks, chunk = chunk_layout(n, chunk_size, parts)
@@ -274,6 +281,9 @@ def _solve_formation(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
         out = (ts_[0], leader[0], relative, jnp.max(steps), _worst_result(result), t_f,
                jnp.min(t_l))
     ts_out, leader, relative, steps, result, t_f_step, t_l_step = out
+    if split_output:
+        return (ts_out, leader, tuple(r[:, :n] for r in relative), steps, result,
+                (t_f_step[:n], t_l_step))
     relative = unsplit(tuple(r[:, :n] for r in relative))
     t_f, t_l = surface_times(ts_out, leader, relative, body.radius)
     surface = jnp.minimum(t_f, t_f_step[:n]), jnp.minimum(t_l, t_l_step)
