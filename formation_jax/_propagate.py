@@ -233,8 +233,9 @@ def _solve_formation(leader0, rel0, ts, body, rtol, atol, solver, max_steps, adj
     steps, result, (t_f (N,), t_l))`, `relative` `(T, N, 6)`, or with `split_output` the
     solver's own six `(T, N)` arrays (x, y, z, x', y', z'), for callers that want the
     components apart (monte_carlo: interleaving them into `(T, N, 6)` and taking them
-    apart again cost more than its statistics); the surface times are then only those
-    the step control saw."""
+    apart again cost ~40 ms a chunk of 4,096 followers and 161 outputs, more than its
+    failure checks and distances, 28 ms); the surface times are then only those the
+    step control saw."""
     n = rel0.shape[0]
     parts = 1 if devices is None else len(devices)
     n_chunks, chunk = chunk_layout(n, chunk_size, parts)
