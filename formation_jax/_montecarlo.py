@@ -416,21 +416,64 @@ def _init_running(T, N, bins, dtype):
     )
 
 
-def _merge(state: _Running, rel6, sep, ok):
-    """Fold one chunk, `rel6` `(6, T, N, C)`, `sep` `(T, N, C)`, `ok` `(C,)`, into the
-    running statistics (Chan et al. parallel update)."""
-    w = ok.astype(rel6.dtype)
-    n_b = jnp.sum(w)
+# Output times per pass of `_moments`: a (6, k, N, C) block of about this many bytes
+# stays in cache while its 21 products are summed. Over the whole (6, T, N, C) at once
+# each product streamed its two operands from memory again.
+_MOMENT_BLOCK_BYTES = 1 << 20
+_PAIRS = tuple((i, j) for i in range(6) for j in range(i, 6))
+
+
+def _moments(rel6, ok):
+    """Valid samples (`ok` `(C,)`) of `rel6` `(6, T, N, C)` reduced to `(count (1,),
+    mean (1, T, N, 6), m2 (1, T, N, 6, 6))`: their number, mean and sum of outer
+    products of the deviations from that mean, with a leading axis to stack pieces on."""
+    _, T, N, C = rel6.shape
+    n_b = jnp.sum(ok.astype(rel6.dtype))
     safe_n_b = jnp.maximum(n_b, 1.0)
-    # A failed sample may hold NaN, which a zero weight would not remove (0 * NaN).
-    comps = [jnp.where(ok, rel6[k], 0.0) for k in range(6)]
-    means = [jnp.sum(u, axis=-1) / safe_n_b for u in comps]
-    devs = [jnp.where(ok, u - m[..., None], 0.0) for u, m in zip(comps, means, strict=True)]
-    # The 21 distinct products, each one reduction over the samples.
-    prods = {(i, j): jnp.sum(devs[i] * devs[j], axis=-1) for i in range(6) for j in range(i, 6)}
-    m2_b = jnp.stack([jnp.stack([prods[min(i, j), max(i, j)] for j in range(6)], -1)
-                      for i in range(6)], -2)
-    mean_b = jnp.stack(means, -1)
+
+    def block(x6):
+        # A failed sample may hold NaN, which a zero weight would not remove (0 * NaN).
+        comps = [jnp.where(ok, x6[k], 0.0) for k in range(6)]
+        means = [jnp.sum(u, axis=-1) / safe_n_b for u in comps]
+        devs = [jnp.where(ok, u - m[..., None], 0.0) for u, m in zip(comps, means, strict=True)]
+        prods = [jnp.sum(devs[i] * devs[j], axis=-1) for i, j in _PAIRS]
+        return jnp.stack(means, -1), jnp.stack(prods, -1)
+
+    k = int(max(1, min(T, _MOMENT_BLOCK_BYTES // (6 * N * C * rel6.dtype.itemsize))))
+    n_blocks = T // k
+
+    def body(i, acc):
+        m, p = block(jax.lax.dynamic_slice_in_dim(rel6, i * k, k, axis=1))
+        return tuple(jax.lax.dynamic_update_slice_in_dim(a, x, i * k, 0)
+                     for a, x in zip(acc, (m, p), strict=True))
+
+    acc = (jnp.zeros((T, N, 6), rel6.dtype), jnp.zeros((T, N, len(_PAIRS)), rel6.dtype))
+    mean, prods = jax.lax.fori_loop(0, n_blocks, body, acc)
+    if T % k:
+        m, p = block(rel6[:, n_blocks * k:])
+        mean, prods = mean.at[n_blocks * k:].set(m), prods.at[n_blocks * k:].set(p)
+    index = {pair: n for n, pair in enumerate(_PAIRS)}
+    m2 = jnp.stack([jnp.stack([prods[..., index[min(i, j), max(i, j)]] for j in range(6)], -1)
+                    for i in range(6)], -2)
+    return n_b[None], mean[None], m2[None]
+
+
+def _merge(state: _Running, rel6, sep, ok, mesh):
+    """Fold one chunk, `rel6` `(6, T, N, C)`, `sep` `(T, N, C)`, `ok` `(C,)` (the sample
+    axis sharded over `mesh`), into the running statistics (Chan et al. parallel
+    update). Each device reduces its own samples to moments; those are pooled here."""
+    if mesh.devices.size > 1:
+        axis = mesh.axis_names[0]
+        moments = jax.shard_map(_moments, mesh=mesh, in_specs=(P(None, None, None, axis),
+                                                               P(axis)),
+                                out_specs=(P(axis),) * 3, check_vma=False)(rel6, ok)
+    else:
+        moments = _moments(rel6, ok)
+    counts, means, m2s = moments
+    n_b = jnp.sum(counts)
+    mean_b = jnp.einsum("k,ktni->tni", counts / jnp.maximum(n_b, 1.0), means)
+    spread = means - mean_b
+    m2_b = jnp.sum(m2s, axis=0) + jnp.einsum("k,ktni,ktnj->tnij", counts, spread, spread)
     n = state.count + n_b
     delta = mean_b - state.mean
     frac = jnp.where(n > 0, n_b / jnp.maximum(n, 1.0), 0.0)
@@ -542,7 +585,7 @@ def _leader_is_nominal(sampler, key, leader0) -> bool:
 
 # Compiled on its own: fused into the chunk above it costs far more compile time. The
 # running state is donated, so the histogram is updated in place, not copied per chunk.
-_merge_jit = jax.jit(_merge, donate_argnums=0)
+_merge_jit = jax.jit(_merge, donate_argnums=0, static_argnums=4)
 
 
 # ------------------------------------------------------------------------- result
@@ -824,7 +867,7 @@ def monte_carlo(
             # The chunk's one solve failed (e.g. max_steps, for a sample that falls
             # towards the centre): solved again sample by sample, only the culprits fail.
             rel6, sep, ok, (c, ml, mf, solved) = _chunk(*args[:-1], False)
-        state = _merge_jit(state, rel6, sep, ok)
+        state = _merge_jit(state, rel6, sep, ok, mesh)
         stop = min(start + chunk, n_samples)
         codes[start:stop] = np.asarray(c)[: stop - start]
         min_leader[start:stop] = np.asarray(ml)[: stop - start]
