@@ -340,3 +340,34 @@ def test_gaussian_sampler_draws_the_requested_covariances():
     d = elements - nominal
     d[:, 3:] = (d[:, 3:] + np.pi) % (2 * np.pi) - np.pi
     check(d, element_cov)
+
+
+@pytest.mark.parametrize("n_devices", [1, 2])
+def test_merged_moments_in_blocks_equal_numpy(monkeypatch, n_devices):
+    # The merge reduces each device's samples in blocks of output times; blocks of 3
+    # over 10 times leave a remainder of 1. Two chunks, failed samples holding NaN,
+    # against numpy's mean and covariance of the valid samples.
+    monkeypatch.setattr(mc, "_MOMENT_BLOCK_BYTES", 3 * 6 * 2 * (40 // n_devices) * 8)
+    rng = np.random.default_rng(3)
+    T, N, C = 10, 2, 40
+    chunks = [rng.normal(size=(6, T, N, C)) * [[[[1.0]]], [[[2.0]]], [[[3.0]]], [[[1e-3]]],
+                                                 [[[2e-3]]], [[[3e-3]]]] + 5.0
+              for _ in range(2)]
+    oks = [rng.random(C) > 0.3 for _ in range(2)]
+    for x, ok in zip(chunks, oks, strict=True):
+        x[..., ~ok] = np.nan
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:n_devices]), ("samples",))
+    shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(None, None, None,
+                                                                        "samples"))
+    merge = jax.jit(mc._merge, static_argnums=4)  # a new trace: the patched block size
+    state = mc._init_running(T, N, 16, jnp.float64)
+    for x, ok in zip(chunks, oks, strict=True):
+        sep = np.sqrt(np.nan_to_num(x[0]) ** 2 + 1.0)
+        state = merge(state, jax.device_put(x, shard), jnp.asarray(sep), jnp.asarray(ok), mesh)
+    valid = np.concatenate([x[..., ok] for x, ok in zip(chunks, oks, strict=True)], axis=-1)
+    assert int(state.count) == valid.shape[-1]
+    np.testing.assert_allclose(np.asarray(state.mean), np.moveaxis(valid.mean(-1), 0, -1),
+                               rtol=1e-13)
+    dev = valid - valid.mean(-1, keepdims=True)
+    m2 = np.einsum("itnc,jtnc->tnij", dev, dev)
+    np.testing.assert_allclose(np.asarray(state.m2), m2, rtol=1e-11, atol=1e-12 * np.abs(m2).max())
