@@ -460,8 +460,9 @@ def _moments(rel6, ok):
 
 def _merge(state: _Running, rel6, sep, ok, mesh):
     """Fold one chunk, `rel6` `(6, T, N, C)`, `sep` `(T, N, C)`, `ok` `(C,)` (the sample
-    axis sharded over `mesh`), into the running statistics (Chan et al. parallel
-    update). Each device reduces its own samples to moments; those are pooled here."""
+    axis sharded over `mesh`), into the running statistics. Each device reduces its own
+    samples to moments, which are pooled with the state's (Chan et al.: the pieces' m2
+    plus their means' spread about the pooled mean)."""
     if mesh.devices.size > 1:
         axis = mesh.axis_names[0]
         moments = jax.shard_map(_moments, mesh=mesh, in_specs=(P(None, None, None, axis),
@@ -469,16 +470,14 @@ def _merge(state: _Running, rel6, sep, ok, mesh):
                                 out_specs=(P(axis),) * 3, check_vma=False)(rel6, ok)
     else:
         moments = _moments(rel6, ok)
-    counts, means, m2s = moments
-    n_b = jnp.sum(counts)
-    mean_b = jnp.einsum("k,ktni->tni", counts / jnp.maximum(n_b, 1.0), means)
-    spread = means - mean_b
-    m2_b = jnp.sum(m2s, axis=0) + jnp.einsum("k,ktni,ktnj->tnij", counts, spread, spread)
-    n = state.count + n_b
-    delta = mean_b - state.mean
-    frac = jnp.where(n > 0, n_b / jnp.maximum(n, 1.0), 0.0)
-    mean = state.mean + delta * frac
-    m2 = state.m2 + m2_b + jnp.einsum("tni,tnj->tnij", delta, delta) * state.count * frac
+    n_b = jnp.sum(moments[0])
+    # The running state is one more piece: pooled with the devices' pieces at once.
+    counts, means, m2s = (jnp.concatenate([x[None], m]) for x, m in
+                          zip((state.count, state.mean, state.m2), moments, strict=True))
+    n = jnp.sum(counts)
+    mean = jnp.einsum("k,ktni->tni", counts / jnp.maximum(n, 1.0), means)
+    spread = means - mean
+    m2 = jnp.sum(m2s, axis=0) + jnp.einsum("k,ktni,ktnj->tnij", counts, spread, spread)
 
     c_min = jnp.min(jnp.where(ok, sep, jnp.inf), axis=-1)
     c_max = jnp.max(jnp.where(ok, sep, -jnp.inf), axis=-1)
