@@ -416,9 +416,11 @@ def _init_running(T, N, bins, dtype):
     )
 
 
-# Output times per pass of `_moments`: a (6, k, N, C) block of about this many bytes
-# stays in cache while its 21 products are summed. Over the whole (6, T, N, C) at once
-# each product streamed its two operands from memory again.
+# Output times per pass of `_moments`: a (6, k, N, C) block of about this many bytes.
+# Chosen by timing, not by cache counters: for N = 4, 1,024 samples on one device, the
+# moments took 29.1 ms over the whole (6, T, N, C) at once, 15.2 ms in blocks of 7 output
+# times (1.4 MB), 18.0 ms in blocks of 23 and 30.6 ms one time at a time
+# (benchmarks/README.md, "the moments reduced device by device").
 _MOMENT_BLOCK_BYTES = 1 << 20
 _PAIRS = tuple((i, j) for i in range(6) for j in range(i, 6))
 

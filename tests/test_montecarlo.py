@@ -347,9 +347,10 @@ def test_merged_moments_in_blocks_equal_numpy(monkeypatch, n_devices):
     # The merge reduces each device's samples in blocks of output times; blocks of 3
     # over 10 times leave a remainder of 1. Two chunks, failed samples holding NaN,
     # against numpy's mean and covariance of the valid samples.
-    monkeypatch.setattr(mc, "_MOMENT_BLOCK_BYTES", 3 * 6 * 2 * (40 // n_devices) * 8)
-    rng = np.random.default_rng(3)
     T, N, C = 10, 2, 40
+    # A (6, 3, N, C / n_devices) float64 block per device.
+    monkeypatch.setattr(mc, "_MOMENT_BLOCK_BYTES", 6 * 3 * N * (C // n_devices) * 8)
+    rng = np.random.default_rng(3)
     chunks = [rng.normal(size=(6, T, N, C)) * [[[[1.0]]], [[[2.0]]], [[[3.0]]], [[[1e-3]]],
                                                  [[[2e-3]]], [[[3e-3]]]] + 5.0
               for _ in range(2)]
