@@ -510,8 +510,10 @@ def propagate(
     The solve is jit-compiled here; repeated calls with the same shapes, dtypes and
     static options do not recompile. Eager calls of up to 256 followers are compiled
     for a rounded-up count (1, 2, 4, 8, 16, 32, 48, 64, ...; the extra followers are
-    copies of the last, cut from the result), so calls with a few more or fewer
-    followers reuse one program. It is differentiable in `leader0`, `rel0` and `body`
+    copies of the last, cut from the result), and for a rounded-up number of output
+    times (powers of two up to 64, then at most 1/8 more; copies of `ts[0]` in front,
+    cut from the result), so calls with a few more or fewer followers or output times
+    reuse one program. It is differentiable in `leader0`, `rel0` and `body`
     and may be vmapped over scenarios.
     """
     if model not in ("nonlinear", "linear"):
@@ -581,11 +583,14 @@ def propagate(
         else:
             host_checked = _all_concrete(leader0, rel, ts, body, disturbance, meter)
             shards = _shard_devices(devices, rel.shape[0], host_checked)
-            n = rel.shape[0]
-            rel_main, disturbance_main = rel, disturbance
+            n, n_times = rel.shape[0], ts.shape[0]
+            rel_main, disturbance_main, ts_main = rel, disturbance, ts
             if host_checked:
-                # Eager solves are compiled for a rounded-up follower count (shape_bucket).
+                # Eager solves are compiled for a rounded-up follower count (shape_bucket)
+                # and a rounded-up number of output times (time_bucket).
                 rel_main, disturbance_main = _pad_followers(rel, disturbance, shape_bucket(n))
+                if time_bucket(n_times) != n_times:
+                    ts_main = _pad_times(ts, time_bucket(n_times))
             other_processes = shards is not None and any(
                 d.process_index != jax.process_index() for d in shards
             )
@@ -601,7 +606,7 @@ def propagate(
                 # Arrays, not Python floats (static in filter_jit): one compiled solve
                 # serves every tolerance.
                 rtol, atol = (jnp.asarray(x, dtype) for x in (rtol, atol))
-                arrays = (leader0, rel_main, ts, body, rtol, atol, disturbance_main)
+                arrays = (leader0, rel_main, ts_main, body, rtol, atol, disturbance_main)
                 if other_processes:
                     # jax.distributed: every process holds the same inputs; as arrays
                     # replicated over all processes' devices, each device then solves
@@ -647,8 +652,9 @@ def propagate(
                     out = jax.tree.map(lambda x: jnp.asarray(gather(x)) if eqx.is_array(x)
                                        else x, out)
                 ts_out, leader, relative, num_steps, result, (t_f, t_l) = out
-            if rel_main.shape[0] != n:
-                relative, t_f = _cut_padding(relative, t_f, n)
+            if rel_main.shape[0] != n or ts_main.shape[0] != n_times:
+                ts_out, leader, relative, t_f = _cut_padding(ts_out, leader, relative, t_f,
+                                                             ts_main.shape[0] - n_times, n)
             if throw and host_checked and result != diffrax.RESULTS.successful:
                 raise eqx.EquinoxRuntimeError(f"propagate: {diffrax.RESULTS[result]}")
     if single:
@@ -667,8 +673,7 @@ def shape_bucket(n: int) -> int:
     where each N compiled its own (~10-20 s). The extra followers cost little where
     the fixed costs per step dominate (benchmarks/bench_shapes.py, warm calls: at most
     1.15x, 17 followers compiled as 32); above 256 they would cost in proportion.
-    (Padding the output times too, with repeats of the last, was tried and dropped:
-    each repeat cost a step's worth of work, +50 % for 2 outputs.)"""
+    (The output times are rounded up too: `time_bucket`.)"""
     if n <= 32:
         return 1 << max(n - 1, 0).bit_length() if n else 0
     if n > 256:
@@ -676,10 +681,31 @@ def shape_bucket(n: int) -> int:
     return -(-n // 16) * 16
 
 
-@functools.partial(jax.jit, static_argnums=2)
-def _cut_padding(relative, t_f, n):
-    # One dispatch (and one small compile per shape) for both cuts.
-    return relative[:, :n], t_f[:n]
+def time_bucket(t: int) -> int:
+    """The number of output times an eager solve of `t` is compiled for: the next power
+    of two up to 64, above that the next multiple of an eighth of the power of two
+    below `t` (at most 1/8 more). The extra times are copies of `ts[0]` put in front
+    and cut from the result: the solution is saved there at the start, so they cost
+    no step and change no state (the same steps and bit-identical states at 1 to 27
+    extra times, with and without `step_to_outputs`; benchmarks/README.md). Padding
+    at the end instead, with repeats of the last time, cost a step each."""
+    if t <= 64:
+        return 1 << max(t - 1, 0).bit_length() if t else 0
+    step = 1 << (t.bit_length() - 4)
+    return -(-t // step) * step
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _pad_times(ts, total):
+    """`ts` (T,) with `total - T` copies of `ts[0]` in front."""
+    return jnp.concatenate([jnp.broadcast_to(ts[:1], (total - ts.shape[0],)), ts])
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _cut_padding(ts, leader, relative, t_f, front, n):
+    # One dispatch (and one small compile per shape) for every cut: the padded times
+    # at the front (time_bucket), the padded followers at the end (shape_bucket).
+    return ts[front:], leader[front:], relative[front:, :n], t_f[:n]
 
 
 def _pad_followers(rel, disturbance, total):

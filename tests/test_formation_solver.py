@@ -123,6 +123,36 @@ def test_nearby_follower_counts_share_one_program_and_each_follower_stays_its_ow
     assert np.all(err.max(axis=0) < 1e-7 * sep + 1e-9)
 
 
+def test_nearby_output_counts_share_one_program_and_the_padding_changes_nothing(monkeypatch):
+    # Eager solves are also compiled for a rounded-up number of output times, padded
+    # with copies of ts[0] in front and cut back: a second call with a few more outputs
+    # compiles nothing, and its states and steps are those of the solve without padding
+    # (time_bucket patched to compile each count as it is), which matches the ECI truth.
+    r_l, v_l, r_f, v_f = _formation(3, seed=5, sep=(0.5, 8.0))
+    leader0, rel0 = fj.leader_from_eci(r_l, v_l), fj.relative_from_eci(r_l, v_l, r_f, v_f)
+    assert _propagate.time_bucket(9) == _propagate.time_bucket(13) == 16
+    kw = dict(rtol=1e-10, atol=1e-11)
+    program = _propagate._solve_nonlinear._cached
+    fj.propagate(leader0, rel0, np.linspace(0.0, 2 * PERIOD, 9), **kw)
+    size = program._cache_size()
+    ts = np.linspace(0.0, 3 * PERIOD, 13)
+    traj = fj.propagate(leader0, rel0, ts, **kw)
+    assert program._cache_size() == size
+    assert traj.relative.shape == (13, 3, 6) and traj.leader.shape == (13, 6)
+    np.testing.assert_array_equal(np.asarray(traj.ts), ts)
+    monkeypatch.setattr(_propagate, "time_bucket", lambda t: t)
+    plain = fj.propagate(leader0, rel0, ts, **kw)
+    assert program._cache_size() == size + 1
+    assert int(traj.num_steps) == int(plain.num_steps)
+    for field in ("relative", "leader", "surface_time"):
+        np.testing.assert_array_equal(np.asarray(getattr(traj, field)),
+                                      np.asarray(getattr(plain, field)), err_msg=field)
+    truth = ref.relative_truth(r_l, v_l, r_f, v_f, ts)
+    err = np.linalg.norm(np.asarray(traj.relative)[..., :3] - truth[..., :3], axis=-1)
+    sep = np.linalg.norm(rel0[:, :3], axis=1)
+    assert np.all(err.max(axis=0) < 1e-7 * sep + 1e-9)
+
+
 def test_a_chunk_is_solved_on_its_own(monkeypatch):
     # Chunks of 4: the 7 followers are compiled as 8 (shape_bucket), chunk 1 holds
     # followers 4..6 and a copy of 6, as does the solve of those three alone (also
