@@ -511,7 +511,8 @@ def propagate(
     static options do not recompile. Eager calls of up to 256 followers are compiled
     for a rounded-up count (1, 2, 4, 8, 16, 32, 48, 64, ...; the extra followers are
     copies of the last, cut from the result), and for a rounded-up number of output
-    times (powers of two up to 64, then at most 1/8 more; copies of `ts[0]` in front,
+    times (powers of two up to 64, then at most 1/8 more, or at most 1/8 throughout
+    above 256 followers; copies of `ts[0]` in front,
     cut from the result), so calls with a few more or fewer followers or output times
     reuse one program. It is differentiable in `leader0`, `rel0` and `body`
     and may be vmapped over scenarios.
@@ -589,8 +590,9 @@ def propagate(
                 # Eager solves are compiled for a rounded-up follower count (shape_bucket)
                 # and a rounded-up number of output times (time_bucket).
                 rel_main, disturbance_main = _pad_followers(rel, disturbance, shape_bucket(n))
-                if time_bucket(n_times) != n_times:
-                    ts_main = _pad_times(ts, time_bucket(n_times))
+                t_bucket = time_bucket(n_times, n)
+                if t_bucket != n_times:
+                    ts_main = _pad_times(ts, t_bucket)
             other_processes = shards is not None and any(
                 d.process_index != jax.process_index() for d in shards
             )
@@ -681,17 +683,19 @@ def shape_bucket(n: int) -> int:
     return -(-n // 16) * 16
 
 
-def time_bucket(t: int) -> int:
-    """The number of output times an eager solve of `t` is compiled for: the next power
-    of two up to 64, above that the next multiple of an eighth of the power of two
-    below `t` (at most 1/8 more). The extra times are copies of `ts[0]` put in front
+def time_bucket(t: int, n: int = 1) -> int:
+    """The number of output times an eager solve of `t` times and `n` followers is
+    compiled for: up to 256 followers, the next power of two up to 64, above that the
+    next multiple of an eighth of the power of two below `t` (at most 1/8 more); above
+    256 followers, where the outputs' memory grows with N as in `shape_bucket`, that
+    finer rounding at every `t`. The extra times are copies of `ts[0]` put in front
     and cut from the result: the solution is saved there at the start, so they cost
     no step and change no state (the same steps and bit-identical states at 1 to 27
     extra times, with and without `step_to_outputs`; benchmarks/README.md). Padding
     at the end instead, with repeats of the last time, cost a step each."""
-    if t <= 64:
+    if t <= 64 and n <= 256:
         return 1 << max(t - 1, 0).bit_length() if t else 0
-    step = 1 << (t.bit_length() - 4)
+    step = 1 << max(t.bit_length() - 4, 0)
     return -(-t // step) * step
 
 

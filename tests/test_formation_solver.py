@@ -131,6 +131,8 @@ def test_nearby_output_counts_share_one_program_and_the_padding_changes_nothing(
     r_l, v_l, r_f, v_f = _formation(3, seed=5, sep=(0.5, 8.0))
     leader0, rel0 = fj.leader_from_eci(r_l, v_l), fj.relative_from_eci(r_l, v_l, r_f, v_f)
     assert _propagate.time_bucket(9) == _propagate.time_bucket(13) == 16
+    # Above 256 followers the rounding stays within 1/8 (the outputs' memory grows with N).
+    assert [_propagate.time_bucket(t, 1000) for t in (9, 13, 33, 65)] == [9, 13, 36, 72]
     kw = dict(rtol=1e-10, atol=1e-11)
     program = _propagate._solve_nonlinear._cached
     fj.propagate(leader0, rel0, np.linspace(0.0, 2 * PERIOD, 9), **kw)
@@ -140,7 +142,7 @@ def test_nearby_output_counts_share_one_program_and_the_padding_changes_nothing(
     assert program._cache_size() == size
     assert traj.relative.shape == (13, 3, 6) and traj.leader.shape == (13, 6)
     np.testing.assert_array_equal(np.asarray(traj.ts), ts)
-    monkeypatch.setattr(_propagate, "time_bucket", lambda t: t)
+    monkeypatch.setattr(_propagate, "time_bucket", lambda t, n=1: t)
     plain = fj.propagate(leader0, rel0, ts, **kw)
     assert program._cache_size() == size + 1
     assert int(traj.num_steps) == int(plain.num_steps)
