@@ -174,6 +174,50 @@ def follower_derivative(
     return jnp.stack([dx, dy, dz, ddx, ddy, ddz])
 
 
+def polar_axis(terms: LeaderTerms):
+    """The body's polar axis in the leader's LVLH frame, (s_i s_theta, s_i c_theta,
+    c_i): three arrays shaped like the leader's terms."""
+    return (terms.sin_i * terms.sin_theta, terms.sin_i * terms.cos_theta, terms.cos_i)
+
+
+class PointGravity(NamedTuple):
+    """The J2 gravity terms at one point p from the body's centre (`point_gravity`):
+    the acceleration there is -p eta2 - e zeta, e the polar axis."""
+
+    eta2: Array  # mu/p^3 + k/p^5 - 5 k Z^2/p^7, s^-2 (Z = e . p)
+    zeta: Array  # 2 k Z/p^5, km/s^2
+    a: Array  # 3 mu/p^5 + 5 k/p^7 - 35 k Z^2/p^9; eta2's gradient is -a p - b e
+    b: Array  # 10 k Z/p^7 = -d(eta2)/dZ
+    c: Array  # 2 k/p^5 = d(zeta)/dZ; zeta's gradient is c e - b p
+    inv3: Array  # 1/p^3 = d(eta2)/d(mu)
+    eta2_k: Array  # d(eta2)/dk
+    zeta_k: Array  # d(zeta)/dk
+
+
+def point_gravity(p, e, mu, k) -> PointGravity:
+    """The J2 gravity terms at the point `p` (three components from the body's centre,
+    km, LVLH, any shape) for the polar axis `e` (`polar_axis`), with the gradient
+    coefficients of `position_jacobian` and the derivatives in mu and k (km^3/s^2,
+    km^5/s^2)."""
+    inv2 = 1 / (p[0] ** 2 + p[1] ** 2 + p[2] ** 2)
+    inv3 = inv2 * jnp.sqrt(inv2)
+    inv5 = inv3 * inv2
+    inv7 = inv5 * inv2
+    z = e[0] * p[0] + e[1] * p[1] + e[2] * p[2]
+    eta2_k = inv5 - 5 * z**2 * inv7
+    zeta_k = 2 * z * inv5
+    return PointGravity(
+        eta2=mu * inv3 + k * eta2_k,
+        zeta=k * zeta_k,
+        a=3 * mu * inv5 + 5 * k * inv7 - 35 * k * z**2 * inv7 * inv2,
+        b=10 * k * z * inv7,
+        c=2 * k * inv5,
+        inv3=inv3,
+        eta2_k=eta2_k,
+        zeta_k=zeta_k,
+    )
+
+
 def position_jacobian(x, y, z, terms: LeaderTerms, body: Body):
     """d(ddx, ddy, ddz)/d(x, y, z) of `follower_derivative` (undisturbed), s^-2: a 3 x 3
     nested tuple, entry `[m][k]` the derivative of acceleration m along position k, each
@@ -191,19 +235,12 @@ def position_jacobian(x, y, z, terms: LeaderTerms, body: Body):
     then, 6.0x now (benchmarks/README.md). No difference of nearly equal terms arises
     here, so the follower's own 1/r_j^n serve. At x = y = z = 0 it is the linear model's
     A2 (`system_matrix`, written there in physics.md's scalar form)."""
-    r, mu, k = terms.r, body.mu, body.k_j2
+    r = terms.r
     w_x, w_z, a_x, a_z = terms.w_x, terms.w_z, terms.a_x, terms.a_z
-    e = (terms.sin_i * terms.sin_theta, terms.sin_i * terms.cos_theta, terms.cos_i)
+    e = polar_axis(terms)
     p = (r + x, y, z)
-    inv2 = 1 / (p[0] ** 2 + p[1] ** 2 + p[2] ** 2)
-    inv3 = inv2 * jnp.sqrt(inv2)
-    inv5 = inv3 * inv2
-    inv7 = inv5 * inv2
-    z_j = e[0] * p[0] + e[1] * p[1] + e[2] * p[2]
-    eta_j2 = mu * inv3 + k * inv5 - 5 * k * z_j**2 * inv7
-    a = 3 * mu * inv5 + 5 * k * inv7 - 35 * k * z_j**2 * inv7 * inv2
-    b = 10 * k * z_j * inv7
-    c = 2 * k * inv5
+    g = point_gravity(p, e, body.mu, body.k_j2)
+    eta_j2, a, b, c = g.eta2, g.a, g.b, g.c
     frame = ((w_z**2, a_z, -w_x * w_z),
              (-a_z, w_z**2 + w_x**2, a_x),
              (-w_x * w_z, -a_x, w_x**2))
@@ -211,6 +248,88 @@ def position_jacobian(x, y, z, terms: LeaderTerms, body: Body):
         a * p[m] * p[n] + b * (p[m] * e[n] + e[m] * p[n]) - c * e[m] * e[n]
         - (eta_j2 if m == n else 0.0) + frame[m][n]
         for n in range(3)) for m in range(3))
+
+
+def accelerations_vjp(rel, terms: LeaderTerms, mu, k, cot):
+    """The reverse-mode derivative of the undisturbed relative accelerations of N
+    followers (`follower_derivative`'s last three components, vmapped), written out.
+
+    `rel` is the six (N,) arrays (x, y, z, x', y', z') (km, km/s), `cot` the three (N,)
+    cotangents of the accelerations (per km/s^2). Returns `(rel_bar, terms_bar)`: the six
+    (N,) cotangents of `rel` and, summed over the followers, those of the leader's
+    quantities `(r, sin_i, cos_i, sin_theta, cos_theta, w_x, w_z, a_x, a_z, mu, k)` (the
+    follower equations use no other; they enter the leader's own equations only through
+    these), for the caller to take through `leader_terms`.
+
+    The acceleration is g(rho_j) - g(rho_l) + F rho + c(rho'): g(p) = -p eta^2 - e zeta
+    the gravity at p (`point_gravity`), rho_j = (r + x, y, z) and rho_l = (r, 0, 0) the
+    follower's and leader's positions from the body's centre, F the frame's rate and
+    acceleration terms (`position_jacobian`) and c the Coriolis term. So the position's
+    cotangent is (G_j + F)^T v (G_j the symmetric gravity gradient), the velocity's
+    C^T v, and r's the first component of G_j v - G_l v (rho_j and rho_l move with r
+    alike). Differentiating `follower_derivative` itself took 11x its own time at 2,000
+    followers (one core), about the whole of the checkpointed reverse mode's backward
+    pass; this takes ... (benchmarks/README.md). The differences g(rho_j) - g(rho_l) the
+    forward forms without cancellation are not needed here: the terms summed for the
+    leader lose about log10(r / separation) digits, ~3 at 10 km in LEO."""
+    x, y, z, dx, dy, dz = rel
+    vx, vy, vz = cot
+    r, w_x, w_z, a_x, a_z = terms.r, terms.w_x, terms.w_z, terms.a_x, terms.a_z
+    e = polar_axis(terms)
+    p = (r + x, y, z)
+    g = point_gravity(p, e, mu, k)
+    pv = p[0] * vx + p[1] * vy + p[2] * vz
+    ev = e[0] * vx + e[1] * vy + e[2] * vz
+    v = (vx, vy, vz)
+    # G_j v = a p (p.v) + b (p (e.v) + e (p.v)) - c e (e.v) - eta^2 v
+    gv = tuple(g.a * p[m] * pv + g.b * (p[m] * ev + e[m] * pv) - g.c * e[m] * ev
+               - g.eta2 * v[m] for m in range(3))
+    ww = w_x * w_z
+    rel_bar = (
+        gv[0] + w_z**2 * vx - a_z * vy - ww * vz,
+        gv[1] + a_z * vx + (w_z**2 + w_x**2) * vy - a_x * vz,
+        gv[2] - ww * vx + a_x * vy + w_x**2 * vz,
+        -2 * w_z * vy,
+        2 * w_z * vx - 2 * w_x * vz,
+        2 * w_x * vy,
+    )
+    # dg/de^T v = b p (p.v) - zeta v - c p (e.v); dg/dmu = -p/p^3; dg/dk = -p eta2_k -
+    # e zeta_k.
+    e_bar = tuple(g.b * p[m] * pv - g.zeta * v[m] - g.c * p[m] * ev for m in range(3))
+    per_follower = (
+        gv[0], *e_bar, -g.inv3 * pv, -g.eta2_k * pv - g.zeta_k * ev,
+        vy * dz - vz * dy, vx * dy - vy * dx,  # Coriolis: w_x, w_z
+        x * vx + y * vy, vx * z + vz * x, y * vy + z * vz,  # frame: w_z^2, w_x w_z, w_x^2
+        vy * z - vz * y, vx * y - vy * x,  # a_x, a_z
+        vx, vy, vz,
+    )
+    # One reduction each: stacked into one sum or one matrix-vector product they ran
+    # 1.2-1.35x slower at 2,000 and 10,000 followers (XLA:CPU, one core).
+    sums = [jnp.sum(q) for q in per_follower]
+    gv0, e0, e1, e2, mu_j, k_j, cor_x, cor_z, f_zz, f_xz, f_xx, a_x_bar, a_z_bar, *v_sum = sums
+    # The leader's own gravity, -g(rho_l), with the summed cotangent.
+    pl = (r, jnp.zeros_like(r), jnp.zeros_like(r))
+    gl = point_gravity(pl, e, mu, k)
+    plv = r * v_sum[0]
+    elv = e[0] * v_sum[0] + e[1] * v_sum[1] + e[2] * v_sum[2]
+    glv0 = gl.a * r * plv + gl.b * (r * elv + e[0] * plv) - gl.c * e[0] * elv - gl.eta2 * v_sum[0]
+    el_bar = [gl.b * pl[m] * plv - gl.zeta * v_sum[m] - gl.c * pl[m] * elv for m in range(3)]
+    e_bar = (e0 - el_bar[0], e1 - el_bar[1], e2 - el_bar[2])
+    si, st, ct = terms.sin_i, terms.sin_theta, terms.cos_theta
+    terms_bar = (
+        gv0 - glv0,
+        e_bar[0] * st + e_bar[1] * ct,  # sin_i
+        e_bar[2],  # cos_i
+        e_bar[0] * si,  # sin_theta
+        e_bar[1] * si,  # cos_theta
+        2 * cor_x - w_z * f_xz + 2 * w_x * f_xx,  # w_x
+        2 * cor_z + 2 * w_z * f_zz - w_x * f_xz,  # w_z
+        a_x_bar,
+        a_z_bar,
+        mu_j + gl.inv3 * plv,
+        k_j + gl.eta2_k * plv + gl.zeta_k * elv,
+    )
+    return rel_bar, terms_bar
 
 
 def follower_field(

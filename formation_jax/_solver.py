@@ -46,6 +46,8 @@ from ._accuracy import check_accuracy
 from ._body import EARTH, Body
 from ._dynamics import (
     FormationState,
+    LeaderTerms,
+    accelerations_vjp,
     disturbed_follower_derivative,
     disturbed_leader_terms,
     follower_derivative,
@@ -460,6 +462,39 @@ def split_formation_field(t, y: FormationState, args) -> FormationState:
         return tuple(d[k] for k in range(6))
 
     return FormationState(leader_derivative(y.leader, body), jax.vmap(one)(*y.relative))
+
+
+def _split_field_vjp(y: FormationState, diff, static, cot: FormationState):
+    """`(y_bar, diff_bar)` of `split_formation_field` at `y` for the output cotangent
+    `cot`, with the followers' part written out (`accelerations_vjp`); `(diff, static)`
+    are the partitioned `(terms, body)`. The field's first three relative outputs are
+    the velocities themselves, in the first- and the second-order layout alike."""
+
+    def leader_part(leader, diff):
+        _, body = eqx.combine(diff, static)
+        t = leader_terms(leader, body)
+        constants = jnp.asarray([body.mu, body.k_j2], leader.dtype)
+        used = (t.r, t.sin_i, t.cos_i, t.sin_theta, t.cos_theta, t.w_x, t.w_z, t.a_x,
+                t.a_z, constants[0], constants[1])
+        return leader_derivative(leader, body), used
+
+    (_, used), pull = jax.vjp(leader_part, y.leader, diff)
+    r, si, ci, st, ct, w_x, w_z, a_x, a_z, mu, k = used
+    terms = LeaderTerms(r=r, vx=None, h=None, sin_i=si, cos_i=ci, sin_theta=st,
+                        cos_theta=ct, w_x=w_x, w_z=w_z, a_x=a_x, a_z=a_z)
+    rel_bar, terms_bar = accelerations_vjp(y.relative, terms, mu, k, cot.relative[3:])
+    leader_bar, diff_bar = pull((cot.leader, terms_bar))
+    rel_bar = (*rel_bar[:3], *(b + c for b, c in zip(rel_bar[3:], cot.relative[:3],
+                                                       strict=True)))
+    return FormationState(leader_bar, rel_bar), diff_bar
+
+
+def _is_split_field(terms) -> bool:
+    """Whether `terms` (as the solver gets them: diffrax wraps the user's term) is the
+    undisturbed `split_formation_field`."""
+    while not isinstance(terms, diffrax.ODETerm) and hasattr(terms, "term"):
+        terms = terms.term
+    return isinstance(terms, diffrax.ODETerm) and terms.vector_field is split_formation_field
 
 
 def split_disturbed_formation_field(t, y: FormationState, args) -> FormationState:
@@ -931,7 +966,11 @@ def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out, unrolled=None
             return _second_order_derivative(y, f.leader, f.relative[3:])
         return f
 
+    split_field = _is_split_field(terms)
+
     def field_vjp(t, y, diff, cot):
+        if split_field:  # autonomous: no cotangent for t
+            return (jnp.zeros_like(t), *_split_field_vjp(y, diff, static, cot))
         return jax.vjp(field, t, y, diff)[1](cot)
 
     def weighted(pairs):

@@ -383,6 +383,84 @@ def test_step_backward_pass_matches_autodiff(second_order, made_jump, all_output
     assert all(float(jnp.max(jnp.abs(x))) == 0 for x in state_bar) == made_jump
 
 
+@pytest.mark.parametrize("a, e, inc", [
+    (ref.RE + 700.0, 0.01, 0.9), (ref.RE + 400.0, 0.0, 0.0), (26600.0, 0.74, 1.1),
+    (ref.RE + 800.0, 0.05, 3.05),
+])
+@pytest.mark.parametrize("sep", [1e-3, 5.0, 500.0])
+def test_written_out_field_vjp_matches_autodiff_and_central_differences(a, e, inc, sep):
+    # The reverse mode's field derivative is written out (`_solver._split_field_vjp`).
+    # References: JAX's reverse mode of the field, and central differences of the field
+    # along random directions of the leader, the followers and the body's constants
+    # (arrays, so that their cotangents are formed). Followers 1 m to 500 km away; orbits
+    # equatorial, eccentric and retrograde.
+    from formation_jax._dynamics import FormationState
+
+    rng = np.random.default_rng(int(sep * 1e3) % 97)
+    n = 6
+    body = fj.Body(jnp.asarray(ref.MU), jnp.asarray(ref.RE), jnp.asarray(ref.J2))
+    leader = jnp.asarray(fj.leader_from_elements(a, e, inc, 0.3, 0.5, 2.0))
+    pos = rng.normal(size=(3, n))
+    pos *= sep * rng.uniform(0.5, 1.0, n) / np.linalg.norm(pos, axis=0)
+    vel = 1e-3 * sep * rng.normal(size=(3, n))
+    y = FormationState(leader, tuple(jnp.asarray(c) for c in np.concatenate([pos, vel])))
+    cot = FormationState(jnp.asarray(rng.normal(size=6)),
+                         tuple(jnp.asarray(rng.normal(size=n)) for _ in range(6)))
+    terms = diffrax.ODETerm(_solver.split_formation_field)
+    diff, static = eqx.partition((terms, body), eqx.is_inexact_array)
+
+    def field(y, diff):
+        terms, body = eqx.combine(diff, static)
+        return terms.vf(0.0, y, body)
+
+    vjp = jax.jit(lambda y, d, c: _solver._split_field_vjp(y, d, static, c))
+    # The followers' cotangents to 1e-13 of each leaf's largest entry, the leader's and
+    # the constants' entry by entry to 1e-13 r / sep: they sum g(rho_j) - g(rho_l) as
+    # two terms, so they lose ~log10(r / sep) digits (measured: 1e-7 at 1 m, 4e-13 at
+    # 5 and 500 km). The leader's own derivative, differentiated by JAX, is left out by
+    # a zero cotangent here and checked with the followers' below.
+    tol = 1e-13 * max(1.0, a / sep)
+    only_followers = FormationState(jnp.zeros(6), cot.relative)
+    got = vjp(y, diff, only_followers)
+    want = jax.vjp(field, y, diff)[1](only_followers)
+    for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        scale = np.abs(w_) if np.size(w_) <= 6 else np.max(np.abs(w_))
+        error = np.abs(np.asarray(g_) - np.asarray(w_))
+        assert np.all(error <= tol * scale), (error, scale)
+    assert len(jax.tree.leaves(got[1])) == 3  # mu, radius, j2
+    got = vjp(y, diff, cot)
+    want = jax.vjp(field, y, diff)[1](cot)
+    for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_allclose(g_, w_, rtol=0, atol=tol * np.max(np.abs(w_)))
+
+    # Central differences, one direction per input group, each scaled to its input.
+    def pairing(y, diff):
+        f = field(y, diff)
+        return sum(jnp.sum(u * v) for u, v in zip(jax.tree.leaves(f), jax.tree.leaves(cot),
+                                                   strict=True))
+
+    def direction(tree):
+        return jax.tree.map(lambda x: jnp.asarray(rng.normal(size=np.shape(x))) * (
+            jnp.abs(x) + 1e-3 * jnp.max(jnp.abs(x))), tree)
+
+    zero_y = jax.tree.map(jnp.zeros_like, y)
+    zero_d = jax.tree.map(jnp.zeros_like, diff)
+    leader_dir = FormationState(direction(y.leader), zero_y.relative)
+    rel_dir = FormationState(zero_y.leader, direction(y.relative))
+    h = 1e-6
+
+    def moved(tree, step, along):
+        return jax.tree.map(lambda u, v: u + step * v, tree, along)
+
+    for dy, dd in ((leader_dir, zero_d), (rel_dir, zero_d), (zero_y, direction(diff))):
+        plus = pairing(moved(y, h, dy), moved(diff, h, dd))
+        minus = pairing(moved(y, -h, dy), moved(diff, -h, dd))
+        numeric = float(plus - minus) / (2 * h)
+        analytic = float(sum(jnp.sum(u * v) for u, v in zip(
+            jax.tree.leaves((got[0], got[1])), jax.tree.leaves((dy, dd)), strict=True)))
+        assert abs(analytic - numeric) <= 1e-6 * abs(analytic) + 1e-15, (analytic, numeric)
+
+
 def _eqn_names(jaxpr):
     """Names of all primitives in `jaxpr`, its sub-jaxprs included."""
     names = [eqn.primitive.name for eqn in jaxpr.eqns]
