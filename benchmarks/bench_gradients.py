@@ -20,6 +20,12 @@ formation, same outputs. Measured, each as a ratio to the forward:
     python benchmarks/bench_gradients.py            # N = 2000 and 10000 (several minutes)
     python benchmarks/bench_gradients.py --quick    # N = 200, one repeat (a smoke test)
     python benchmarks/bench_gradients.py --n 2000 --only reverse,stm6
+    python benchmarks/bench_gradients.py --field-vjp --n 256 2000 10000
+
+`--field-vjp` times the formation field's reverse-mode derivative alone, as the checkpointed
+step's backward pass uses it: the library's written-out one (`_solver._split_field_vjp`)
+against JAX's vjp of the same field, and the field itself, each as 200 evaluations in one
+compiled loop (so that dispatch is not timed), best of 7.
 
 Needs only the core install.
 """
@@ -122,6 +128,53 @@ def run(n, kinds, repeats):
               f"{m / 2**20:9.2f} MiB  {m / base_m:6.2f}x memory", flush=True)
 
 
+def field_vjp(n, evaluations=200):
+    """Microseconds per evaluation: (field, JAX's vjp of it, the written-out vjp)."""
+    import equinox as eqx
+
+    from formation_jax import _solver
+    from formation_jax._dynamics import FormationState
+
+    rel = formation(n)
+    y = FormationState(LEADER0, _solver.split(rel))
+    rng = np.random.default_rng(1)
+    cot = FormationState(jnp.ones(6), tuple(jnp.asarray(rng.normal(size=n)) for _ in range(6)))
+    terms = diffrax.ODETerm(_solver.split_formation_field)
+    diff, static = eqx.partition((terms, fj.EARTH), eqx.is_inexact_array)
+
+    def field(y, diff):
+        terms, body = eqx.combine(diff, static)
+        return terms.vf(0.0, y, body)
+
+    def jax_vjp(y, cot):
+        return jax.vjp(field, y, diff)[1](cot)[0]
+
+    def written_out(y, cot):
+        return _solver._split_field_vjp(y, diff, static, cot)[0]
+
+    def looped(step):
+        # Each evaluation feeds the next, so XLA cannot hoist it out of the loop.
+        def body(i, carry):
+            return jax.tree.map(lambda a, b: a + 1e-9 * b, carry, step(carry))
+        return jax.jit(lambda x: jax.lax.fori_loop(0, evaluations, body, x))
+
+    programs = {
+        "field": (looped(lambda y: field(y, diff)), y),
+        "JAX vjp": (looped(lambda c: jax_vjp(y, c)), cot),
+        "written out": (looped(lambda c: written_out(y, c)), cot),
+    }
+    out = {}
+    for name, (f, x) in programs.items():
+        jax.block_until_ready(f(x))
+        times = []
+        for _ in range(7):
+            t = time.perf_counter()
+            jax.block_until_ready(f(x))
+            times.append((time.perf_counter() - t) / evaluations)
+        out[name] = min(times) * 1e6
+    return out
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="N = 200, one repeat")
@@ -130,6 +183,8 @@ def main():
                    + ", ".join(KINDS))
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--all-cores", action="store_true", help="do not pin to one core")
+    p.add_argument("--field-vjp", action="store_true",
+                   help="time the field's derivative alone (see the module docstring)")
     args = p.parse_args()
     kinds = [k for k in args.only.split(",") if k]
     bad = [k for k in kinds if k not in KINDS]
@@ -141,6 +196,13 @@ def main():
     print(f"jax {jax.__version__}, diffrax {diffrax.__version__}, devices {jax.devices()}, "
           f"{cores} core(s)")
     for n in ns:
+        if args.field_vjp:
+            t = field_vjp(n)
+            print(f"N = {n}: field {t['field']:.1f} us, JAX vjp {t['JAX vjp']:.1f} us "
+                  f"({t['JAX vjp'] / t['field']:.2f}x the field), written out "
+                  f"{t['written out']:.1f} us ({t['written out'] / t['field']:.2f}x the field, "
+                  f"{t['JAX vjp'] / t['written out']:.2f}x faster than JAX's)", flush=True)
+            continue
         run(n, kinds, repeats)
 
 

@@ -267,11 +267,13 @@ def accelerations_vjp(rel, terms: LeaderTerms, mu, k, cot):
     acceleration terms (`position_jacobian`) and c the Coriolis term. So the position's
     cotangent is (G_j + F)^T v (G_j the symmetric gravity gradient), the velocity's
     C^T v, and r's the first component of G_j v - G_l v (rho_j and rho_l move with r
-    alike). Differentiating `follower_derivative` itself took 11x its own time at 2,000
-    followers (one core), about the whole of the checkpointed reverse mode's backward
-    pass; this takes ... (benchmarks/README.md). The differences g(rho_j) - g(rho_l) the
-    forward forms without cancellation are not needed here: the terms summed for the
-    leader lose about log10(r / separation) digits, ~3 at 10 km in LEO."""
+    alike). JAX's reverse mode of the field took 8.8x the field's own time at 2,000
+    followers (210 against 24 us, one core, in a compiled loop), most of the checkpointed
+    reverse mode's backward pass; this takes 1.8x (44 us; `bench_gradients.py --field-vjp`,
+    benchmarks/README.md). The differences g(rho_j) - g(rho_l), which the forward forms
+    without cancellation, are summed here as two terms: the cotangents of the leader and
+    of the constants lose about log10(r / separation) digits (measured against JAX's
+    reverse mode: 1e-7 relative at 1 m, 4e-13 at 5 km; the followers' own keep ~1e-13)."""
     x, y, z, dx, dy, dz = rel
     vx, vy, vz = cot
     r, w_x, w_z, a_x, a_z = terms.r, terms.w_x, terms.w_z, terms.a_x, terms.a_z

@@ -902,14 +902,14 @@ def _tableau():
 
 
 # State size (floats) from which the step's backward pass is written out stage by stage
-# instead of looped over the stages: about 1,000 followers. Reverse mode of
-# bench_gradients.py's task, one core, one process per form: at 2,000 followers the
-# written-out form ran in 1122 ms against 1494 ms and took 2.78x the forward's memory
-# against 3.22x; at 300 followers, 281 against 267 ms, and at 2 followers 45 against
-# 44 ms. It costs ~20 s more to compile (61 s against 38 s at 2 followers), which is worth
-# paying only where the stage buffers no longer fit in cache (benchmarks/README.md,
-# 2026-12-24).
-UNROLLED_ADJOINT_STATE = 6 * 1024
+# instead of looped over the stages: about 256 followers. Reverse mode of
+# bench_gradients.py's task, one core, one fresh process per form (first call / warm
+# call, written out against looped; benchmarks/README.md, fifth session of 2026-12-25):
+# 2 followers 30.1 s / 18.0 ms against 18.7 s / 19.8 ms; 30: 28.1 / 27.9 against
+# 21.3 / 35.3; 100: 30.7 / 47.5 against 24.2 / 63.0; 300: 34.4 / 62 against 25.5 / 172;
+# 2,000: 32.6 / 294 against 24.6 / 654. Writing it out costs 6-11 s more to compile,
+# repaid after ~80 warm calls at 300 followers and ~400 at 100.
+UNROLLED_ADJOINT_STATE = 6 * 256
 
 
 def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out, unrolled=None):
@@ -922,7 +922,8 @@ def _stages_adjoint(inputs, made_jump, second_order, ks, grad_out, unrolled=None
     stage's state y_m) goes through the field's vjp at y_i to y_i's, which is handed on
     to y0, dt and the earlier k_j. The field is linearized at the y_i re-formed from
     `ks`; the steps themselves, and so the step sizes, are the forward's (see
-    `_replayed_stages`).
+    `_replayed_stages`). The undisturbed formation field's vjp is the written-out one
+    (`_split_field_vjp`); other fields' are JAX's.
 
     Two forms of the same sums (`unrolled`; by default chosen from the state's size,
     `UNROLLED_ADJOINT_STATE`):
