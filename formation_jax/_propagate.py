@@ -56,6 +56,7 @@ from ._solver import (  # noqa: F401
     split,
     split_disturbed_formation_field,
     split_formation_field,
+    stacked_formation_field,
     step_controller,
     unsplit,
 )
@@ -157,6 +158,9 @@ def _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint,
             field = split_disturbed_formation_field
     else:
         field = functools.partial(formation_field, follower_axis=1)
+        if isinstance(adjoint, diffrax.BacksolveAdjoint):
+            # Its adjoint equation takes the field's vjp at every stage: the written-out one.
+            field = stacked_formation_field
         if disturbance is not None:
             field = functools.partial(disturbed_formation_field, follower_axis=1)
     args, jumps = body, None
@@ -466,7 +470,8 @@ def propagate(
       `throw`) if it needs more steps.
     - `adjoint`: `"reverse"` (default; `jax.grad`, `jax.vjp`; checkpointed, storing
       `16 + T // 3` solver states, fewer for short solves: measured at 2,000
-      followers, ~12x the forward's time and ~6x its memory, benchmarks/README.md;
+      followers, 10 orbits, ~4.8x the forward's time and ~2.5x its memory (at 10,000,
+      ~6x and ~2.9x), benchmarks/README.md;
       `diffrax.RecursiveCheckpointAdjoint(checkpoints=...)` chooses),
       `"forward"` (`jax.jvp`, `jax.jacfwd`), or any `diffrax.AbstractAdjoint`, e.g.
       `diffrax.BacksolveAdjoint()` (nonlinear model: the least memory, ~2x the

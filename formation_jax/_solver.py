@@ -51,6 +51,7 @@ from ._dynamics import (
     disturbed_follower_derivative,
     disturbed_leader_terms,
     follower_derivative,
+    formation_field,
     leader_derivative,
     leader_terms,
 )
@@ -487,6 +488,41 @@ def _split_field_vjp(y: FormationState, diff, static, cot: FormationState):
     rel_bar = (*rel_bar[:3], *(b + c for b, c in zip(rel_bar[3:], cot.relative[:3],
                                                        strict=True)))
     return FormationState(leader_bar, rel_bar), diff_bar
+
+
+@eqx.filter_custom_vjp
+def _stacked_field_values(y_and_body):
+    y, body = y_and_body
+    return formation_field(None, y, body, follower_axis=1)
+
+
+@_stacked_field_values.def_fwd
+def _stacked_field_values_fwd(perturbed, y_and_body):
+    del perturbed
+    return _stacked_field_values.fn(y_and_body), None
+
+
+@_stacked_field_values.def_bwd
+def _stacked_field_values_bwd(residuals, grad_obj, perturbed, y_and_body):
+    del residuals, perturbed
+    y, body = y_and_body
+    cot = jax.tree.map(lambda g, x: jnp.zeros_like(x) if g is None else g, grad_obj,
+                       jax.eval_shape(_stacked_field_values.fn, y_and_body),
+                       is_leaf=lambda x: x is None)
+    diff, static = eqx.partition((None, body), eqx.is_inexact_array)
+    y_bar, diff_bar = _split_field_vjp(
+        FormationState(y.leader, split(y.relative.T)), diff, static,
+        FormationState(cot.leader, split(cot.relative.T)))
+    return FormationState(y_bar.leader, jnp.stack(y_bar.relative)), diff_bar[1]
+
+
+def stacked_formation_field(t, y: FormationState, args) -> FormationState:
+    """`formation_field` with the followers on axis 1 (`y.relative` `(6, N)`), whose
+    reverse-mode derivative is the written-out one (`_split_field_vjp`); for diffrax's
+    own solvers under `diffrax.BacksolveAdjoint`, whose adjoint equation takes the
+    field's vjp at every stage. Reverse mode only (no `jax.jvp`); `args` is the `Body`."""
+    del t
+    return _stacked_field_values((y, args))
 
 
 def _is_split_field(terms) -> bool:

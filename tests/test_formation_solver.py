@@ -203,14 +203,15 @@ def test_bad_devices(bad):
 def test_gradient_through_chunks_matches_finite_differences(monkeypatch):
     leader0, rel0 = _inputs(5)
     ts = jnp.linspace(0.0, PERIOD, 3)
-    # The stages written out, as for large formations: small ones loop over them by
-    # default, and the other gradient tests run that form.
+    # The stages and the step's backward pass written out, as for large formations:
+    # small ones loop over them by default, and the other gradient tests run that form.
     kw = dict(rtol=1e-10, atol=1e-12, solver=fj.FormationDopri8(second_order=True, looped=False))
 
     def cost(rel):
         return jnp.sum(fj.propagate(leader0, rel, ts, **kw).relative[-1, :, :3] ** 2)
 
     monkeypatch.setattr(_solver, "CHUNK", 3)
+    monkeypatch.setattr(_solver, "UNROLLED_ADJOINT_STATE", 0)
     grad = np.asarray(jax.grad(cost)(rel0))
     # Central differences of an adaptive solve are noisy at the 1e-4 level (a changed
     # input moves the steps), so they check the gradient to 1e-3. (The gradient of the
