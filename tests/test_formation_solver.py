@@ -415,24 +415,29 @@ def test_written_out_field_vjp_matches_autodiff_and_central_differences(a, e, in
         return terms.vf(0.0, y, body)
 
     vjp = jax.jit(lambda y, d, c: _solver._split_field_vjp(y, d, static, c))
-    # The followers' cotangents to 1e-13 of each leaf's largest entry, the leader's and
-    # the constants' entry by entry to 1e-13 r / sep: they sum g(rho_j) - g(rho_l) as
-    # two terms, so they lose ~log10(r / sep) digits (measured: 1e-7 at 1 m, 4e-13 at
-    # 5 and 500 km). The leader's own derivative, differentiated by JAX, is left out by
-    # a zero cotangent here and checked with the followers' below.
-    tol = 1e-13 * max(1.0, a / sep)
+    # The followers' (N,) cotangents to 2e-12 of each one's largest entry (measured:
+    # up to 2.3e-13). The leader's and the constants', entry by entry, to 1e-13 r / sep:
+    # they sum g(rho_j) - g(rho_l) as two terms, so they lose ~log10(r / sep) digits
+    # (measured: 1e-7 at 1 m, 4e-13 at 5 and 500 km). The leader's own derivative,
+    # differentiated by JAX, is left out by a zero cotangent here and checked with the
+    # followers' below.
+    tol_followers, tol_leader = 2e-12, 1e-13 * max(1.0, a / sep)
+
+    def check(got, want, entrywise):
+        for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+            error = np.abs(np.asarray(g_) - np.asarray(w_))
+            if np.size(w_) > 6:
+                assert np.all(error <= tol_followers * np.max(np.abs(w_))), error.max()
+            else:
+                scale = np.abs(w_) if entrywise else np.max(np.abs(w_))
+                assert np.all(error <= tol_leader * scale), (error, scale)
+
     only_followers = FormationState(jnp.zeros(6), cot.relative)
     got = vjp(y, diff, only_followers)
-    want = jax.vjp(field, y, diff)[1](only_followers)
-    for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
-        scale = np.abs(w_) if np.size(w_) <= 6 else np.max(np.abs(w_))
-        error = np.abs(np.asarray(g_) - np.asarray(w_))
-        assert np.all(error <= tol * scale), (error, scale)
+    check(got, jax.vjp(field, y, diff)[1](only_followers), entrywise=True)
     assert len(jax.tree.leaves(got[1])) == 3  # mu, radius, j2
     got = vjp(y, diff, cot)
-    want = jax.vjp(field, y, diff)[1](cot)
-    for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
-        np.testing.assert_allclose(g_, w_, rtol=0, atol=tol * np.max(np.abs(w_)))
+    check(got, jax.vjp(field, y, diff)[1](cot), entrywise=False)
 
     # Central differences, one direction per input group, each scaled to its input.
     def pairing(y, diff):
