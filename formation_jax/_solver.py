@@ -511,8 +511,8 @@ def _stacked_field_values_bwd(residuals, grad_obj, perturbed, y_and_body):
                        is_leaf=lambda x: x is None)
     diff, static = eqx.partition((None, body), eqx.is_inexact_array)
     y_bar, diff_bar = _split_field_vjp(
-        FormationState(y.leader, split(y.relative.T)), diff, static,
-        FormationState(cot.leader, split(cot.relative.T)))
+        FormationState(y.leader, tuple(y.relative)), diff, static,
+        FormationState(cot.leader, tuple(cot.relative)))
     return FormationState(y_bar.leader, jnp.stack(y_bar.relative)), diff_bar[1]
 
 
