@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._diffeqsolve import diffeqsolve
 from ._dynamics import leader_derivative
 from ._elements import leader_mean_motion
 from ._frames import check_leader0
@@ -115,7 +116,7 @@ def _discretize(leader0, ts, body, rtol, max_steps):
     b = control_matrix(leader0.dtype)
     # The leader along the whole grid first; then one (Phi, Gamma) solve per interval,
     # all vmapped into one batched solve.
-    leader_sol = diffrax.diffeqsolve(
+    leader_sol = diffeqsolve(
         diffrax.ODETerm(lambda t, y, args: leader_derivative(y, args)), solver, ts[0], ts[-1],
         None, leader0, args=body, saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.ClipStepSizeController(
@@ -125,7 +126,7 @@ def _discretize(leader0, ts, body, rtol, max_steps):
     leaders = leader_sol.ys
 
     def interval(l0, t0, t1):
-        sol = diffrax.diffeqsolve(
+        sol = diffeqsolve(
             diffrax.ODETerm(_field), solver, t0, t1, None,
             _State(l0, eye, jnp.zeros((6, 3), leader0.dtype)), args=(body, b),
             stepsize_controller=controller, max_steps=max_steps)

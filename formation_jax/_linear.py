@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._body import EARTH, Body, check_body
+from ._diffeqsolve import diffeqsolve
 from ._dynamics import leader_derivative, leader_terms
 from ._elements import leader_mean_motion
 from ._frames import check_leader0
@@ -161,7 +162,7 @@ def _solve_stm(leader0, ts, body, rtol, solver, max_steps, adjoint, throw, progr
     norm = _STMNorm(leader_error_scale(leader0, rtol), leader_mean_motion(leader0, body), rtol)
     controller = step_controller(norm, ts, step_to_outputs)
     eye = jnp.eye(6, dtype=leader0.dtype)
-    sol = diffrax.diffeqsolve(
+    sol = diffeqsolve(
         diffrax.ODETerm(_stm_field),
         solver,
         t0=ts[0],

@@ -22,6 +22,7 @@ from ._accuracy import (
     resolve_tolerances,
 )
 from ._body import EARTH, Body, check_body
+from ._diffeqsolve import diffeqsolve
 from ._distributed import gather, global_mesh, shard_host_array
 from ._disturbance import check_disturbance
 from ._dynamics import FormationState, disturbed_formation_field, formation_field
@@ -171,7 +172,7 @@ def _solve_block(leader0, rel, ts, body, rtol, atol, solver, max_steps, adjoint,
         jumps = None if jumps is None else jax.lax.stop_gradient(jumps.astype(ts.dtype))
     controller = step_controller(norm, ts, step_to_outputs, jumps,
                                  jax.lax.stop_gradient(body.radius))
-    sol = diffrax.diffeqsolve(
+    sol = diffeqsolve(
         diffrax.ODETerm(field),
         solver,
         t0=ts[0],

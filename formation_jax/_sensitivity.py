@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._body import EARTH, Body
+from ._diffeqsolve import diffeqsolve
 from ._disturbance import check_disturbance
 from ._dynamics import (
     FormationState,
@@ -258,7 +259,7 @@ def _stm_solve(leader0, rel0, ts, body, options, wrt_leader):
     eye = jnp.eye(6, dtype=dtype)
     rel_cols = jnp.broadcast_to(eye[:, :, None], (6, 6, n))
     lead_cols = FormationState(eye, jnp.zeros((6, 6, n), dtype)) if wrt_leader else None
-    sol = diffrax.diffeqsolve(
+    sol = diffeqsolve(
         diffrax.ODETerm(_variational_field(field, undisturbed=disturbance is None)),
         solver,
         t0=ts[0],
