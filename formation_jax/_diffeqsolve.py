@@ -7,8 +7,9 @@ calls. Each lowers to ~24 scalar HLO operations (integer bit arithmetic and sele
 every solve program carries a chain of ~2,400 operations: 60 % of the operations of
 `propagate`'s program at 4 followers. `diffeqsolve` below traces diffrax's loop with
 the same 100 results read from one `lax.scan` of equinox's `prevbefore` (`_Internal`):
-the same values, a few operations in the program. XLA compiles `propagate`'s program at
-4 followers in ~20 % less time (benchmarks/README.md).
+the same values, a few operations in the program. Measured (benchmarks/bench_compile.py,
+benchmarks/README.md), `propagate`'s program traced and compiled in 0.78x the time at 4
+followers and 0.76x at 4,096, `stm`'s in 0.91x.
 """
 
 import diffrax
