@@ -442,18 +442,18 @@ def _moments(rel6, ok):
         return jnp.stack(means, -1), jnp.stack(prods, -1)
 
     k = int(max(1, min(T, _MOMENT_BLOCK_BYTES // (6 * N * C * rel6.dtype.itemsize))))
-    n_blocks = T // k
 
     def body(i, acc):
-        m, p = block(jax.lax.dynamic_slice_in_dim(rel6, i * k, k, axis=1))
-        return tuple(jax.lax.dynamic_update_slice_in_dim(a, x, i * k, 0)
+        # The last block starts at T - k (dynamic slices clamp their start), so it redoes
+        # a few output times, with the same values, instead of a second copy of `block`
+        # for the remainder in the program.
+        start = jnp.minimum(i * k, T - k)
+        m, p = block(jax.lax.dynamic_slice_in_dim(rel6, start, k, axis=1))
+        return tuple(jax.lax.dynamic_update_slice_in_dim(a, x, start, 0)
                      for a, x in zip(acc, (m, p), strict=True))
 
     acc = (jnp.zeros((T, N, 6), rel6.dtype), jnp.zeros((T, N, len(_PAIRS)), rel6.dtype))
-    mean, prods = jax.lax.fori_loop(0, n_blocks, body, acc)
-    if T % k:
-        m, p = block(rel6[:, n_blocks * k:])
-        mean, prods = mean.at[n_blocks * k:].set(m), prods.at[n_blocks * k:].set(p)
+    mean, prods = jax.lax.fori_loop(0, -(-T // k), body, acc)
     index = {pair: n for n, pair in enumerate(_PAIRS)}
     m2 = jnp.stack([jnp.stack([prods[..., index[min(i, j), max(i, j)]] for j in range(6)], -1)
                     for i in range(6)], -2)

@@ -345,7 +345,7 @@ def test_gaussian_sampler_draws_the_requested_covariances():
 @pytest.mark.parametrize("n_devices", [1, 2])
 def test_merged_moments_in_blocks_equal_numpy(monkeypatch, n_devices):
     # The merge reduces each device's samples in blocks of output times; blocks of 3
-    # over 10 times leave a remainder of 1. Two chunks, failed samples holding NaN,
+    # over 10 times: the last starts at 7, redoing two. Two chunks, failed samples holding NaN,
     # against numpy's mean and covariance of the valid samples.
     T, N, C = 10, 2, 40
     # A (6, 3, N, C / n_devices) float64 block per device.
