@@ -424,13 +424,18 @@ def test_written_out_field_vjp_matches_autodiff_and_central_differences(a, e, in
     tol_followers, tol_leader = 2e-12, 1e-13 * max(1.0, a / sep)
 
     def check(got, want, entrywise):
-        for w_, g_ in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        # By position in the tree (y's cotangent, then the constants'), not by size:
+        # the followers' leaves are (n,) = (6,), as large as the leader's.
+        (y_got, d_got), (y_want, d_want) = got, want
+        for w_, g_ in zip(y_want.relative, y_got.relative, strict=True):
             error = np.abs(np.asarray(g_) - np.asarray(w_))
-            if np.size(w_) > 6:
-                assert np.all(error <= tol_followers * np.max(np.abs(w_))), error.max()
-            else:
-                scale = np.abs(w_) if entrywise else np.max(np.abs(w_))
-                assert np.all(error <= tol_leader * scale), (error, scale)
+            assert np.all(error <= tol_followers * np.max(np.abs(w_))), error.max()
+        leader = [(y_want.leader, y_got.leader)] + list(zip(
+            jax.tree.leaves(d_want), jax.tree.leaves(d_got), strict=True))
+        for w_, g_ in leader:
+            error = np.abs(np.asarray(g_) - np.asarray(w_))
+            scale = np.abs(w_) if entrywise else np.max(np.abs(w_))
+            assert np.all(error <= tol_leader * scale), (error, scale)
 
     only_followers = FormationState(jnp.zeros(6), cot.relative)
     got = vjp(y, diff, only_followers)
